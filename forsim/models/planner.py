@@ -245,6 +245,11 @@ class TrajectoryHead(nn.Module):
         super().__init__()
         self.horizon = horizon
         self.net = mlp(d_model, 2 * d_model, horizon * 6)
+        # Start as exact constant-velocity motion: at OUT_SCALE metres per unit, a default-initialised
+        # last layer would add metres of noise, where constant velocity is already within decimetres
+        # on highway traffic; the corrections are learned from zero.
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
         t = torch.arange(1, horizon + 1, dtype=torch.float32) * dt
         zeros, ones = torch.zeros(horizon), torch.ones(horizon)
         self.register_buffer("cv_base", torch.stack([zeros, zeros, ones, zeros, zeros, zeros], -1), persistent=False)
