@@ -5,7 +5,7 @@ frames) is in the log. For a sample, the planner's *target mode* is the referenc
 actually drives on (least mean lateral offset of its logged future to each reference line) and,
 on that line, the longitudinal mode closest to the logged future (winner-takes-all). The loss is
 
-    SmoothL1(winner trajectory, logged future) + CE(scores, target mode) + predictor composite loss
+    L1(winner positions) + SmoothL1(winner headings, velocities) + CE(scores, target mode) + predictor loss
 
 with the predictor's targets the logged futures of the centre vehicle's K neighbours. Episodes are
 split into training and held-out episodes; training stops early when the held-out loss stops
@@ -44,10 +44,10 @@ from forsim.sim import agent_state, state_to_points
 
 log = logging.getLogger(__name__)
 
-PRETRAIN_VERSION = 2  # 2: trajectory heads start as exact constant velocity
+PRETRAIN_VERSION = 3  # 3: candidates are residuals on anchor trajectories (reference line x acceleration)
 # The model keys a checkpoint must agree on to be loaded into a model built from cfg.model.
 MODEL_KEYS = ("d_model", "n_heads", "encoder_layers", "decoder_layers", "n_ref", "n_lon", "horizon",
-              "n_neighbors", "n_lanes", "lane_points", "lane_spacing", "ref_points", "ref_spacing")
+              "n_neighbors", "n_lanes", "lane_points", "lane_spacing", "ref_points", "ref_spacing", "lateral_tau")
 
 
 class CheckpointMismatchError(ValueError):
@@ -93,6 +93,15 @@ def split_by_episode(samples: torch.Tensor, episode: torch.Tensor, val_fraction:
     return samples[~is_val], samples[is_val]
 
 
+def centre_future(logs: TensorDict, pairs: torch.Tensor, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The logged future ``[b, T, 6]`` of each pair's vehicle in its own current frame, and its current
+    speed ``[b]`` (the same targets as :func:`batch`, without featurizing the scenes)."""
+    s, a = pairs[:, 0], pairs[:, 1]
+    now = logs["scene"].agents[s, a, -1]  # [b, F]
+    points = state_to_points(agent_state(logs["future"][s, a, :horizon]))  # [b, T, 6] world frame
+    return to_agent(points, now[:, :2], now[:, 2]), now[:, 3]
+
+
 def batch(logs: TensorDict, pairs: torch.Tensor, cfg_model) -> TensorDict:
     """Features and targets of ``pairs [b, 2]``: the centre's future ``[b, T, 6]`` and its
     neighbours' futures ``[b, K, T, 6]`` (with ``[b, K, T]`` masks), in the centre's frame."""
@@ -111,6 +120,26 @@ def batch(logs: TensorDict, pairs: torch.Tensor, cfg_model) -> TensorDict:
     nb_valid &= feats["neighbor_mask"][..., None]
     return TensorDict(features=feats, target=target, neighbor_target=nb, neighbor_valid=nb_valid,
                       batch_size=[len(a)])
+
+
+def fit_lon_accel(target: torch.Tensor, speed: torch.Tensor, n_lon: int, dt: float, iters: int = 50) -> torch.Tensor:
+    """The longitudinal modes' anchor accelerations [m/s^2], ``[n_lon]`` ascending: 1-D k-means of each
+    sample's least-squares constant acceleration (``x(t) - v0 t = a t^2 / 2``), initialised at the
+    quantiles, so the anchors sit where the logged drivers' accelerations are dense (mostly cruising,
+    with braking and speeding-up tails). target ``[b, T, 6]`` agent frame, speed ``[b]``."""
+    T = target.shape[1]
+    t = torch.arange(1, T + 1, dtype=target.dtype) * dt
+    basis = 0.5 * t**2
+    a = ((target[..., 0] - speed[:, None] * t) * basis).sum(-1) / (basis**2).sum()
+    if n_lon == 1:
+        return a.median().reshape(1)
+    centres = torch.quantile(a, (torch.arange(n_lon, dtype=a.dtype) + 0.5) / n_lon)
+    for _ in range(iters):
+        k = (a[:, None] - centres).abs().argmin(-1)
+        sums = torch.zeros_like(centres).index_add_(0, k, a)
+        counts = torch.bincount(k, minlength=n_lon).to(a.dtype)
+        centres = torch.where(counts > 0, sums / counts.clamp_min(1), centres)
+    return centres.sort().values
 
 
 def target_mode(target: torch.Tensor, refs: torch.Tensor, ref_point_valid: torch.Tensor,
@@ -140,7 +169,10 @@ def losses(planner: Planner, predictor: Predictor, b: TensorDict, dt: float) -> 
         ref, lon = target_mode(b["target"], f["refs"], f["ref_point_valid"], f["ref_mask"], traj)
     rows = torch.arange(n)
     winner = traj[rows, ref, lon]  # [b, T, 6]
-    loss_traj = F.smooth_l1_loss(winner, b["target"])
+    # L1 on the positions: the futures are mostly within decimetres of the anchors, where SmoothL1's
+    # quadratic part gives the residuals almost no gradient next to the score's cross-entropy.
+    loss_traj = (F.l1_loss(winner[..., :2], b["target"][..., :2])
+                 + F.smooth_l1_loss(winner[..., 2:], b["target"][..., 2:]))
     loss_score = F.cross_entropy(logits.reshape(n, R * Nl), ref * Nl + lon)
     pred = predictor(f)["trajectories"]
     p = predictor_loss(pred, b["neighbor_target"], b["neighbor_valid"], dt)
@@ -205,6 +237,9 @@ def train(cfg: DictConfig, logs: TensorDict, log_dir: Path | None = None, progre
         raise RuntimeError(f"pre-training needs training and held-out samples; got {len(train_pairs)} and "
                            f"{len(val_pairs)} from {len(samples)}: raise budget.demos.episodes or duration")
     log.info("pre-training on %d samples (%d held out), %d epochs max", len(train_pairs), len(val_pairs), p.epochs)
+    with torch.no_grad():
+        planner.lon_accel.copy_(fit_lon_accel(*centre_future(logs, train_pairs, m.horizon), m.n_lon, dt))
+    log.info("longitudinal anchors [m/s^2]: %s", ", ".join(f"{a:.2f}" for a in planner.lon_accel.tolist()))
     logger = CSVLogger(exp_name="pretrain", log_dir=str(log_dir)) if log_dir is not None else None
     g = torch.Generator().manual_seed(int(cfg.seed))
     steps_per_epoch = math.ceil(len(train_pairs) / p.batch_size)

@@ -93,12 +93,14 @@ def group_advantage(returns: torch.Tensor, valid: torch.Tensor, eps: float = 1e-
     candidates get 0; a group with a single valid candidate gets 0 too.
     """
     valid = valid.bool()
+    # In float64: returns of ~50 with a spread of a few cm would otherwise lose zero mean to rounding.
+    returns64 = returns.double()
     n = valid.sum(-1, keepdim=True).clamp(min=1)
-    r = torch.where(valid, returns, torch.zeros_like(returns))
+    r = torch.where(valid, returns64, 0.0)
     mean = r.sum(-1, keepdim=True) / n
     var = ((r - mean) ** 2 * valid).sum(-1, keepdim=True) / (n - 1).clamp(min=1)
-    adv = (returns - mean) / (var.sqrt() + eps)
-    return torch.where(valid & (n > 1), adv, torch.zeros_like(adv))
+    adv = (returns64 - mean) / (var.sqrt() + eps)
+    return torch.where(valid & (n > 1), adv, 0.0).to(returns.dtype)
 
 
 def wrap_angle(a: torch.Tensor) -> torch.Tensor:

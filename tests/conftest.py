@@ -12,6 +12,16 @@ def compose_cfg(*overrides: str):
         return compose(config_name="config", overrides=list(overrides))
 
 
+def varied_heads(model: torch.nn.Module) -> torch.nn.Module:
+    """``model`` (a planner or predictor) with its trajectory heads' last layers at torch's default
+    random init: untrained heads start as exact constant velocity, which makes every candidate, and
+    a re-prediction from a constant-velocity state, the same motion; tests of choosing between
+    candidates or of re-predicting need them to differ."""
+    for head in (m for m in model.modules() if type(m).__name__ == "TrajectoryHead"):
+        head.net[-1].reset_parameters()
+    return model
+
+
 @pytest.fixture
 def one_thread():
     """Single-threaded torch for the small networks here: on a shared 2-core machine extra threads only wait."""

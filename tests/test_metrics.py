@@ -25,6 +25,8 @@ from forsim.metrics import (
 )
 from forsim.sim.collision import boxes_intersect
 
+from .conftest import varied_heads
+
 DT = 0.1
 CFG = load_metrics_config()
 
@@ -246,7 +248,8 @@ def test_metrics_of_a_real_evaluation_log(tiny_cfg, one_thread):
     from forsim.policy import TrafficPolicy
 
     torch.manual_seed(0)
-    planner = Planner.from_cfg(tiny_cfg.model, dt=float(tiny_cfg.env.dt)).eval()  # untrained: any policy will do
+    # Untrained with random heads: any policy will do, but constant velocity would make every speed equal.
+    planner = varied_heads(Planner.from_cfg(tiny_cfg.model, dt=float(tiny_cfg.env.dt))).eval()
     env = make_env(tiny_cfg, duration=2.0)
     log = run_episodes(env, TrafficPolicy(planner, tiny_cfg.model), [500_000], progress=False)
     m = compute_metrics(log, tiny_cfg.metrics)

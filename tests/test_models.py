@@ -6,7 +6,8 @@ import torch
 import forsim.models.planner as planner_module
 from forsim.features import featurize
 from forsim.models import Planner, Predictor, ScoreHead, predictor_loss
-from forsim.models.planner import MASKED_LOGIT
+from forsim.models.planner import MASKED_LOGIT, anchor_trajectories
+from forsim.pretrain import fit_lon_accel
 
 from .conftest import compose_cfg
 from .test_features import TRAFFIC, make_scene, stacked_scenes
@@ -92,6 +93,62 @@ def test_blocked_forward_matches_unblocked(cfg, monkeypatch):
     torch.testing.assert_close(blocked["logits"], whole["logits"])
     for k, p in planner.named_parameters():
         torch.testing.assert_close(p.grad, grads[k], msg=k)
+
+
+def _straight_refs(offsets, points=40, spacing=5.0):
+    """Straight reference lines along +x at lateral ``offsets`` [m] (agent frame), from x = 0."""
+    xs = torch.arange(points) * spacing
+    refs = torch.stack([torch.stack([xs, torch.full_like(xs, o), torch.ones_like(xs), torch.zeros_like(xs)], -1)
+                        for o in offsets])
+    return refs[None], torch.ones(1, len(offsets), points, dtype=torch.bool)
+
+
+def test_anchor_trajectories_follow_the_reference_line_at_each_acceleration():
+    T, dt, tau = 40, 0.1, 0.8
+    refs, pv = _straight_refs([0.0, 3.5, -3.5])
+    mask = torch.tensor([[True, True, False]])  # the right line is missing
+    accel = torch.tensor([-3.0, 0.0, 1.0])
+    out = anchor_trajectories(refs, pv, mask, torch.tensor([10.0]), accel, T, dt, 5.0, tau)
+    assert out.shape == (1, 3, 3, T, 6)
+    t = torch.arange(1, T + 1) * dt
+    # Current line, no acceleration: exactly constant velocity along x.
+    cv = torch.stack([10 * t, 0 * t, 1 + 0 * t, 0 * t, 10 + 0 * t, 0 * t], -1)
+    torch.testing.assert_close(out[0, 0, 1], cv)
+    # +1 m/s^2: x = v t + t^2 / 2 (trapezoidal distance, exact for constant acceleration).
+    torch.testing.assert_close(out[0, 0, 2, :, 0], 10 * t + 0.5 * t**2)
+    # -3 m/s^2 stops after 3.33 s at 16.7 m and stays there, never backwards.
+    x = out[0, 0, 0, :, 0]
+    assert (x.diff() >= -1e-6).all() and abs(x[-1].item() - 10**2 / 6) < 0.1 and out[0, 0, 0, -1, 4] == 0
+    # The left line: a lane change whose lateral offset decays as exp(-t / tau).
+    torch.testing.assert_close(out[0, 1, 1, :, 1], 3.5 * (1 - torch.exp(-t / tau)))
+    assert (out[0, 1, 1, :, 3] > 0).all()  # heading to the left while it moves over
+    torch.testing.assert_close(out[0, 1, 1, :, 2:4].norm(dim=-1), torch.ones(T))
+    # The missing line gets constant velocity.
+    torch.testing.assert_close(out[0, 2, 1], cv)
+
+
+def test_untrained_planner_proposes_its_anchors(cfg):
+    planner = Planner.from_cfg(cfg).eval()
+    f = features(cfg)
+    with torch.no_grad():
+        out = planner(f)
+        torch.testing.assert_close(out["trajectories"], planner.anchors(f))
+    # Distinct longitudinal modes from the start (not one constant-velocity motion for all).
+    assert (out["trajectories"][:, 0, 0, -1, 0] < out["trajectories"][:, 0, -1, -1, 0]).all()
+
+
+def test_fit_lon_accel_finds_the_acceleration_clusters():
+    T, dt = 40, 0.1
+    t = torch.arange(1, T + 1) * dt
+    g = torch.Generator().manual_seed(0)
+    a = torch.cat([torch.full((300,), 0.0), torch.full((50,), -2.0), torch.full((50,), 1.0)])
+    a = a + 0.01 * torch.randn(len(a), generator=g)
+    speed = 20 + 5 * torch.rand(len(a), generator=g)
+    target = torch.zeros(len(a), T, 6)
+    target[..., 0] = speed[:, None] * t + 0.5 * a[:, None] * t**2
+    centres = fit_lon_accel(target, speed, 3, dt)
+    torch.testing.assert_close(centres, torch.tensor([-2.0, 0.0, 1.0]), atol=0.01, rtol=0)
+    assert fit_lon_accel(target, speed, 1, dt).shape == (1,)
 
 
 def test_predictor_shapes_and_frames(cfg):

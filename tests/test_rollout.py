@@ -23,6 +23,8 @@ from forsim.scene import ROLE_AV, ROLE_BACKGROUND, ROLE_CBV, Scene
 from forsim.scene import AgentFeature as AF
 from forsim.sim import PIDController, agent_state, bicycle_rollout, pid_track
 
+from .conftest import varied_heads
+
 DT, H, T = 0.1, 10, 40
 WIDTH = 4.0
 
@@ -272,7 +274,7 @@ def _prediction(cfg, predictor, scene, center):
 @pytest.mark.parametrize("others", [SinglePrediction(), StepwisePrediction()])
 def test_single_predicts_once_and_stepwise_once_per_virtual_step(cfg, others):
     torch.manual_seed(2)
-    predictor = Counting(Predictor.from_cfg(cfg.model))
+    predictor = Counting(varied_heads(Predictor.from_cfg(cfg.model)))
     scene, center, cand, valid = quiet_inputs()
     sim = make_sim(cfg, PerfectTracking(), others, predictor=predictor)
     out = sim(scene, center, cand, valid)

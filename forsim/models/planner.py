@@ -33,7 +33,10 @@ __all__ = [
     "PolylineEncoder",
     "SceneEncoder",
     "ScoreHead",
+    "TrajectoryHead",
     "Planner",
+    "anchor_trajectories",
+    "constant_velocity",
     "to_agent",
     "to_world",
 ]
@@ -237,34 +240,79 @@ class ScoreHead(nn.Module):
         return self.net(query).squeeze(-1).masked_fill(~valid, MASKED_LOGIT)
 
 
-class TrajectoryHead(nn.Module):
-    """MLP -> ``[..., T, 6]`` in the agent's own frame, as a residual on constant-velocity motion
-    along the x axis at ``speed`` ``[...]``; cos/sin normalised."""
+def constant_velocity(speed: torch.Tensor, horizon: int, dt: float) -> torch.Tensor:
+    """Constant-velocity motion along the x axis of the agent's own frame: ``speed [...]`` [m/s] ->
+    points ``[..., T, 6]`` ``[v t, 0, 1, 0, v, 0]`` at ``t = dt .. T dt``."""
+    t = torch.arange(1, horizon + 1, dtype=speed.dtype, device=speed.device) * dt
+    v = speed[..., None].expand(*speed.shape, horizon)
+    zeros, ones = torch.zeros_like(v), torch.ones_like(v)
+    return torch.stack([v * t, zeros, ones, zeros, v, zeros], dim=-1)
 
-    def __init__(self, d_model: int, horizon: int, dt: float):
+
+def anchor_trajectories(refs: torch.Tensor, ref_point_valid: torch.Tensor, ref_mask: torch.Tensor,
+                        speed: torch.Tensor, accel: torch.Tensor, horizon: int, dt: float, spacing: float,
+                        lateral_tau: float) -> torch.Tensor:
+    """Each candidate's anchor: along reference line r, at constant acceleration ``accel[k]``.
+
+    refs ``[B, R, P, 4]`` (points ``x, y`` and unit directions, agent frame, ``spacing`` metres apart from
+    the agent's projection on the line), ``ref_point_valid [B, R, P]``, ``ref_mask [B, R]``; speed ``[B]``
+    [m/s]; accel ``[Nl]`` [m/s^2]. Returns points ``[B, R, Nl, T, 6]`` ``[x, y, cos, sin, vx, vy]``.
+
+    The distance along the line follows ``v(t) = max(v0 + a t, 0)``; the lateral offset from the line
+    decays as ``exp(-t / lateral_tau)`` (highway-env's lateral controller is first order, tau 0.6 s,
+    behind a 0.2 s heading lag), so a neighbour's reference line is a lane change. Velocities and
+    headings are the finite differences of the positions. Missing lines get constant velocity.
+    """
+    B, R, P, _ = refs.shape
+    Nl = accel.shape[0]
+    t = torch.arange(1, horizon + 1, dtype=refs.dtype, device=refs.device) * dt  # [T]
+    v = (speed[:, None, None] + accel[:, None] * t).clamp_min(0.0)  # [B, Nl, T]
+    v_prev = torch.cat([speed[:, None, None].expand(B, Nl, 1), v[..., :-1]], dim=-1)
+    s = torch.cumsum((v + v_prev) * (0.5 * dt), dim=-1)  # [B, Nl, T] distance travelled
+    last = (ref_point_valid.sum(-1) - 1).clamp_min(0)  # [B, R] last point on the line
+    j = torch.minimum((s / spacing).floor().long()[:, None], last[..., None, None])  # [B, R, Nl, T]
+    at = refs.gather(2, j.reshape(B, R, Nl * horizon, 1).expand(-1, -1, -1, 4)).view(B, R, Nl, horizon, 4)
+    u = at[..., 2:4]
+    normal = torch.stack([-u[..., 1], u[..., 0]], dim=-1)
+    offset = -(refs[:, :, 0, :2] * torch.stack([-refs[:, :, 0, 3], refs[:, :, 0, 2]], -1)).sum(-1)  # [B, R]
+    decay = torch.exp(-t / lateral_tau)  # [T]
+    pos = (at[..., :2] + (s[:, None] - j * spacing)[..., None] * u
+           + normal * (offset[..., None, None] * decay)[..., None])  # [B, R, Nl, T, 2]
+    prev = torch.cat([torch.zeros_like(pos[..., :1, :]), pos[..., :-1, :]], dim=-2)
+    vel = (pos - prev) / dt
+    norm = vel.norm(dim=-1, keepdim=True)
+    heading = torch.where(norm > 1e-3, vel / norm.clamp_min(1e-3), u)
+    anchor = torch.cat([pos, heading, vel], dim=-1)
+    cv = constant_velocity(speed, horizon, dt)[:, None, None]
+    return torch.where(ref_mask[..., None, None, None], anchor, cv)
+
+
+class TrajectoryHead(nn.Module):
+    """MLP -> ``[..., T, 6]`` in the agent's own frame, as a residual (``OUT_SCALE`` metres or m/s per
+    unit) on a base trajectory ``[..., T, 6]``; cos/sin normalised."""
+
+    def __init__(self, d_model: int, horizon: int):
         super().__init__()
         self.horizon = horizon
         self.net = mlp(d_model, 2 * d_model, horizon * 6)
-        # Start as exact constant-velocity motion: at OUT_SCALE metres per unit, a default-initialised
-        # last layer would add metres of noise, where constant velocity is already within decimetres
-        # on highway traffic; the corrections are learned from zero.
+        # Start as the base motion exactly: at OUT_SCALE metres per unit, a default-initialised last
+        # layer would add metres of noise where the base is within decimetres on highway traffic.
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
-        t = torch.arange(1, horizon + 1, dtype=torch.float32) * dt
-        zeros, ones = torch.zeros(horizon), torch.ones(horizon)
-        self.register_buffer("cv_base", torch.stack([zeros, zeros, ones, zeros, zeros, zeros], -1), persistent=False)
-        self.register_buffer("cv_speed", torch.stack([t, zeros, zeros, zeros, ones, zeros], -1), persistent=False)
         self.register_buffer("out_scale", torch.tensor([OUT_SCALE, OUT_SCALE, 1.0, 1.0, OUT_SCALE, OUT_SCALE]),
                              persistent=False)
 
-    def forward(self, x: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
         raw = self.net(x).unflatten(-1, (self.horizon, 6))
-        # traj = raw * scale + constant velocity v along x: [v t, 0, 1, 0, v, 0]
-        cv = torch.addcmul(self.cv_base, speed[..., None, None], self.cv_speed)
-        traj = torch.addcmul(cv, raw, self.out_scale)
+        traj = torch.addcmul(base, raw, self.out_scale)
         heading = traj[..., 2:4]
         return torch.cat([traj[..., :2], heading / heading.norm(dim=-1, keepdim=True).clamp_min(1e-6),
                           traj[..., 4:]], dim=-1)
+
+
+def default_lon_accel(n_lon: int) -> torch.Tensor:
+    """Longitudinal anchors [m/s^2] before pre-training fits them to the logs: braking to mild acceleration."""
+    return torch.zeros(1) if n_lon == 1 else torch.linspace(-2.0, 1.0, n_lon)
 
 
 class Planner(nn.Module):
@@ -272,25 +320,37 @@ class Planner(nn.Module):
     ``conf/model/*.yaml``; ``dt`` [s] between trajectory points (the constant-velocity prior)."""
 
     def __init__(self, d_model: int = 64, n_heads: int = 4, encoder_layers: int = 2, decoder_layers: int = 2,
-                 n_ref: int = 3, n_lon: int = 4, horizon: int = 40, dt: float = 0.1, dropout: float = 0.0):
+                 n_ref: int = 3, n_lon: int = 4, horizon: int = 40, dt: float = 0.1, dropout: float = 0.0,
+                 ref_spacing: float = 5.0, lateral_tau: float = 0.8):
         super().__init__()
         self.d_model, self.n_ref, self.n_lon, self.horizon = d_model, n_ref, n_lon, horizon
+        self.dt, self.ref_spacing, self.lateral_tau = dt, ref_spacing, lateral_tau
+        # Each longitudinal mode's anchor acceleration [m/s^2]; pre-training fits them to the logs
+        # (``forsim.pretrain.fit_lon_accel``) and they travel with the weights.
+        self.register_buffer("lon_accel", default_lon_accel(n_lon))
         self.encoder = SceneEncoder(d_model, n_heads, encoder_layers, dropout)
         self.ref_encoder = PolylineEncoder(d_model)
         self.lon_queries = nn.Parameter(torch.randn(n_lon, d_model) / math.sqrt(d_model))
         self.decoder = nn.ModuleList(DecoderLayer(d_model, n_heads, dropout) for _ in range(decoder_layers))
         self.norm = nn.LayerNorm(d_model)
-        self.trajectory_head = TrajectoryHead(d_model, horizon, dt)
+        self.trajectory_head = TrajectoryHead(d_model, horizon)
         self.score_head = ScoreHead(d_model)
 
     @classmethod
     def from_cfg(cls, cfg_model, dt: float = 0.1) -> Planner:
         return cls(d_model=cfg_model.d_model, n_heads=cfg_model.n_heads, encoder_layers=cfg_model.encoder_layers,
                    decoder_layers=cfg_model.decoder_layers, n_ref=cfg_model.n_ref, n_lon=cfg_model.n_lon,
-                   horizon=cfg_model.horizon, dt=dt, dropout=cfg_model.get("dropout", 0.0))
+                   horizon=cfg_model.horizon, dt=dt, dropout=cfg_model.get("dropout", 0.0),
+                   ref_spacing=cfg_model.ref_spacing, lateral_tau=cfg_model.get("lateral_tau", 0.8))
 
     def forward(self, features: TensorDict) -> TensorDict:
         return blocked_forward(self._forward, features, self.d_model)
+
+    def anchors(self, f: TensorDict) -> torch.Tensor:
+        """The candidates' anchor trajectories ``[B, R, Nl, T, 6]`` (see :func:`anchor_trajectories`)."""
+        speed = f["agent"][:, -1, AgentInput.VX]  # centre's current speed in its own frame
+        return anchor_trajectories(f["refs"], f["ref_point_valid"], f["ref_mask"], speed, self.lon_accel,
+                                   self.horizon, self.dt, self.ref_spacing, self.lateral_tau)
 
     def _forward(self, f: TensorDict) -> TensorDict:
         tokens, token_mask = self.encoder(f)
@@ -305,8 +365,7 @@ class Planner(nn.Module):
             q = layer(q, attend, tokens, token_mask)
         q = self.norm(q)
         valid = ref_mask.unsqueeze(-1).expand(-1, -1, self.n_lon).contiguous()
-        speed = f["agent"][:, -1, AgentInput.VX]  # centre's current speed in its own frame
-        traj = self.trajectory_head(q, speed[:, None, None])
+        traj = self.trajectory_head(q, self.anchors(f))
         emb = tokens.masked_fill(~token_mask.unsqueeze(-1), -torch.inf).amax(1)
         return TensorDict(trajectories=traj, logits=self.score_head(q, valid), valid=valid, query=q, embedding=emb,
                           batch_size=f.batch_size)

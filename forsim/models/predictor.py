@@ -15,7 +15,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from forsim.features import AgentInput, to_world
-from forsim.models.planner import SceneEncoder, TrajectoryHead, blocked_forward
+from forsim.models.planner import SceneEncoder, TrajectoryHead, blocked_forward, constant_velocity
 
 __all__ = ["Predictor", "predictor_loss"]
 
@@ -24,9 +24,9 @@ class Predictor(nn.Module):
     def __init__(self, d_model: int = 64, n_heads: int = 4, encoder_layers: int = 2, horizon: int = 40,
                  dt: float = 0.1, dropout: float = 0.0):
         super().__init__()
-        self.d_model, self.horizon = d_model, horizon
+        self.d_model, self.horizon, self.dt = d_model, horizon, dt
         self.encoder = SceneEncoder(d_model, n_heads, encoder_layers, dropout)
-        self.head = TrajectoryHead(d_model, horizon, dt)
+        self.head = TrajectoryHead(d_model, horizon)
 
     @classmethod
     def from_cfg(cls, cfg_model, dt: float = 0.1) -> Predictor:
@@ -42,7 +42,7 @@ class Predictor(nn.Module):
         now = f["neighbors"][:, :, -1]  # [B, K, F] current frame, centre frame
         # Signed speed along its heading (velocity = heading * speed in the features).
         speed = now[..., AgentInput.VX] * now[..., AgentInput.COS] + now[..., AgentInput.VY] * now[..., AgentInput.SIN]
-        local = self.head(tokens[:, 1 : 1 + K], speed)  # [B, K, T, 6], neighbour's own frame
+        local = self.head(tokens[:, 1 : 1 + K], constant_velocity(speed, self.horizon, self.dt))  # [B, K, T, 6]
         yaw = torch.atan2(now[..., AgentInput.SIN], now[..., AgentInput.COS])
         traj = to_world(local, now[..., AgentInput.X : AgentInput.Y + 1], yaw)
         valid = f["neighbor_mask"]

@@ -13,4 +13,5 @@ lane_points: 20         # points per featurized lane polyline
 lane_spacing: 5.0       # [m] between featurized lane points
 ref_points: 40          # points per featurized reference line
 ref_spacing: 5.0        # [m] between reference-line points
+lateral_tau: 0.8        # [s] lateral offset decay of the candidates' anchors (a neighbour's line: a lane change)
 dropout: 0.0
