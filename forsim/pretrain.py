@@ -44,7 +44,7 @@ from forsim.sim import agent_state, state_to_points
 
 log = logging.getLogger(__name__)
 
-PRETRAIN_VERSION = 3  # 3: candidates are residuals on anchor trajectories (reference line x acceleration)
+PRETRAIN_VERSION = 4  # 4: candidates are residuals on anchor trajectories (reference line x acceleration), L1 positions
 # The model keys a checkpoint must agree on to be loaded into a model built from cfg.model.
 MODEL_KEYS = ("d_model", "n_heads", "encoder_layers", "decoder_layers", "n_ref", "n_lon", "horizon",
               "n_neighbors", "n_lanes", "lane_points", "lane_spacing", "ref_points", "ref_spacing", "lateral_tau")
