@@ -1,9 +1,11 @@
 """Imitation pre-training of the planner and the predictor on the driving logs (paper Sec. III-A).
 
 Samples are every vehicle at every logged decision step whose whole future (``model.horizon``
-frames) is in the log. For a sample, the planner's *target mode* is the reference line the vehicle
-actually drives on (least mean lateral offset of its logged future to each reference line) and,
-on that line, the longitudinal mode closest to the logged future (winner-takes-all). The loss is
+frames) is in the log. Before training, the longitudinal modes' anchor accelerations are fitted to the
+training futures (:func:`fit_lon_accel`). For a sample, the planner's *target mode* is the reference
+line the vehicle actually drives on (least mean lateral offset of its logged future to each reference
+line) and, on that line, the longitudinal mode whose anchor is closest to the logged future; that
+candidate alone is regressed (winner-takes-all). The loss is
 
     L1(winner positions) + SmoothL1(winner headings, velocities) + CE(scores, target mode) + predictor loss
 
@@ -37,14 +39,14 @@ from forsim.cache import CorruptCacheError, cached, config_hash
 from forsim.config import validate
 from forsim.demos import demos_key, load_or_build_demos
 from forsim.features import featurize, to_agent
-from forsim.models.planner import Planner
+from forsim.models.planner import Planner, along_track
 from forsim.models.predictor import Predictor, predictor_loss
 from forsim.scene import ROLE_PAD, Scene, project_to_polyline
 from forsim.sim import agent_state, state_to_points
 
 log = logging.getLogger(__name__)
 
-PRETRAIN_VERSION = 4  # 4: candidates are residuals on anchor trajectories (reference line x acceleration), L1 positions
+PRETRAIN_VERSION = 6  # 6: residuals on anchors fitted for minADE, modes assigned by anchor, L1 positions
 # The model keys a checkpoint must agree on to be loaded into a model built from cfg.model.
 MODEL_KEYS = ("d_model", "n_heads", "encoder_layers", "decoder_layers", "n_ref", "n_lon", "horizon",
               "n_neighbors", "n_lanes", "lane_points", "lane_spacing", "ref_points", "ref_spacing", "lateral_tau")
@@ -122,24 +124,34 @@ def batch(logs: TensorDict, pairs: torch.Tensor, cfg_model) -> TensorDict:
                       batch_size=[len(a)])
 
 
-def fit_lon_accel(target: torch.Tensor, speed: torch.Tensor, n_lon: int, dt: float, iters: int = 50) -> torch.Tensor:
-    """The longitudinal modes' anchor accelerations [m/s^2], ``[n_lon]`` ascending: 1-D k-means of each
-    sample's least-squares constant acceleration (``x(t) - v0 t = a t^2 / 2``), initialised at the
-    quantiles, so the anchors sit where the logged drivers' accelerations are dense (mostly cruising,
-    with braking and speeding-up tails). target ``[b, T, 6]`` agent frame, speed ``[b]``."""
+def fit_lon_accel(target: torch.Tensor, speed: torch.Tensor, n_lon: int, dt: float, lo: float = -4.0,
+                  hi: float = 2.0, step: float = 0.05, iters: int = 20) -> torch.Tensor:
+    """The longitudinal modes' anchor accelerations [m/s^2], ``[n_lon]`` ascending, chosen on a grid
+    (``lo .. hi`` every ``step``) to minimise the anchors' own longitudinal minADE over the samples:
+    mean over samples of ``min_k mean_t |x(t) - s_k(t)|``, ``s_k`` the distance along the line at
+    acceleration k (:func:`~forsim.models.planner.along_track`). That is k-medoids under the measure
+    the planner is judged by; k-means of fitted accelerations would spend modes on the rare hard
+    braking instead of the dense small corrections. Coordinate descent from the quantiles of the
+    samples' least-squares constant accelerations. target ``[b, T, 6]`` agent frame, speed ``[b]``."""
     T = target.shape[1]
     t = torch.arange(1, T + 1, dtype=target.dtype) * dt
     basis = 0.5 * t**2
-    a = ((target[..., 0] - speed[:, None] * t) * basis).sum(-1) / (basis**2).sum()
-    if n_lon == 1:
-        return a.median().reshape(1)
-    centres = torch.quantile(a, (torch.arange(n_lon, dtype=a.dtype) + 0.5) / n_lon)
+    fitted = ((target[..., 0] - speed[:, None] * t) * basis).sum(-1) / (basis**2).sum()
+    grid = torch.linspace(lo, hi, round((hi - lo) / step) + 1, dtype=target.dtype)
+    cost = torch.cat([(along_track(v, grid, T, dt) - x[:, None, :, 0]).abs().mean(-1)  # [b, grid]
+                      for v, x in zip(speed.split(4096), target.split(4096), strict=True)])
+    start = torch.quantile(fitted, (torch.arange(n_lon, dtype=target.dtype) + 0.5) / n_lon).clamp(lo, hi)
+    pick = (start[:, None] - grid).abs().argmin(-1)
     for _ in range(iters):
-        k = (a[:, None] - centres).abs().argmin(-1)
-        sums = torch.zeros_like(centres).index_add_(0, k, a)
-        counts = torch.bincount(k, minlength=n_lon).to(a.dtype)
-        centres = torch.where(counts > 0, sums / counts.clamp_min(1), centres)
-    return centres.sort().values
+        before = pick.clone()
+        for k in range(n_lon):
+            others = pick[torch.arange(n_lon) != k]
+            best_other = cost[:, others].amin(-1, keepdim=True) if len(others) else torch.full_like(cost[:, :1],
+                                                                                                   torch.inf)
+            pick[k] = torch.minimum(best_other, cost).mean(0).argmin()
+        if torch.equal(pick, before):
+            break
+    return grid[pick].sort().values
 
 
 def target_mode(target: torch.Tensor, refs: torch.Tensor, ref_point_valid: torch.Tensor,
@@ -147,7 +159,8 @@ def target_mode(target: torch.Tensor, refs: torch.Tensor, ref_point_valid: torch
     """The reference line the vehicle drives on and the closest longitudinal mode on it.
 
     target ``[b, T, 6]``; refs ``[b, R, P, >=2]`` with ``ref_point_valid [b, R, P]``, ``ref_mask [b, R]``;
-    trajectories ``[b, R, Nl, T, 6]`` (all in the agent frame). Returns (ref ``[b]``, lon ``[b]``).
+    trajectories ``[b, R, Nl, T, 6]`` the modes to compare (pre-training passes the anchors), all in the
+    agent frame. Returns (ref ``[b]``, lon ``[b]``).
     """
     T = target.shape[1]
     late = target[:, T // 2 :, None, :2].transpose(1, 2)  # [b, 1, T/2, 2]: where the vehicle ends up
@@ -166,7 +179,9 @@ def losses(planner: Planner, predictor: Predictor, b: TensorDict, dt: float) -> 
     traj, logits = out["trajectories"], out["logits"]
     n, R, Nl = logits.shape
     with torch.no_grad():
-        ref, lon = target_mode(b["target"], f["refs"], f["ref_point_valid"], f["ref_mask"], traj)
+        # Modes assigned by their anchors, not by the moving candidates: a sample's label stays put,
+        # so the scores' cross-entropy has a fixed target and each mode's residual its own samples.
+        ref, lon = target_mode(b["target"], f["refs"], f["ref_point_valid"], f["ref_mask"], planner.anchors(f))
     rows = torch.arange(n)
     winner = traj[rows, ref, lon]  # [b, T, 6]
     # L1 on the positions: the futures are mostly within decimetres of the anchors, where SmoothL1's

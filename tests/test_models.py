@@ -9,7 +9,7 @@ from forsim.models import Planner, Predictor, ScoreHead, predictor_loss
 from forsim.models.planner import MASKED_LOGIT, anchor_trajectories
 from forsim.pretrain import fit_lon_accel
 
-from .conftest import compose_cfg
+from .conftest import compose_cfg, varied_heads
 from .test_features import TRAFFIC, make_scene, stacked_scenes
 
 
@@ -208,3 +208,36 @@ def test_bench_planner_prints_fraction_last(capsys):
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert last.startswith("planner (featurize + forward) achieved FLOP/s over fp32 matmul rate at batch 3:")
     assert 0.0 < float(last.rsplit(":", 1)[1]) < 1.0
+
+
+def _pad_columns(f, extra: int = 3):
+    """``f`` with ``extra`` more neighbour, lane and lane-point slots, all padding."""
+    import torch.nn.functional as F_
+
+    out = dict(f.items())
+    for key, dim in (("neighbors", 1), ("neighbor_valid", 1), ("neighbor_mask", 1), ("neighbor_index", 1),
+                     ("lanes", 1), ("lane_point_valid", 1), ("lane_mask", 1), ("lane_attr", 1), ("lane_index", 1)):
+        x = out[key]
+        pad = [0, 0] * (x.dim() - 1 - dim) + [0, extra]
+        out[key] = F_.pad(x, pad, value=-1 if key.endswith("index") else 0)
+    for key in ("lanes", "lane_point_valid"):
+        x = out[key]
+        out[key] = F_.pad(x, [0, 0] * (x.dim() - 3) + [0, extra], value=0)
+    return f.__class__(out, batch_size=f.batch_size)
+
+
+def test_padding_slots_change_no_output(cfg):
+    torch.manual_seed(0)
+    planner = varied_heads(Planner.from_cfg(cfg)).eval()
+    predictor = varied_heads(Predictor.from_cfg(cfg)).eval()
+    f = features(cfg)
+    padded = _pad_columns(f)
+    assert padded["lanes"].shape[1] == f["lanes"].shape[1] + 3
+    with torch.no_grad():
+        a, b = planner(f), planner(padded)
+        for key in ("trajectories", "logits", "embedding"):
+            torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-5)
+        p, q = predictor(f), predictor(padded)
+    K = f["neighbors"].shape[1]
+    torch.testing.assert_close(p["trajectories"], q["trajectories"][:, :K], rtol=1e-5, atol=1e-5)
+    assert q["trajectories"].shape[1] == K + 3 and not q["valid"][:, K:].any()

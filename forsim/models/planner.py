@@ -4,7 +4,10 @@ Input: the TensorDict of :func:`forsim.features.featurize` (any batch dims ``[..
 agent's frame. Output (same batch dims):
 
 - ``trajectories`` ``[..., R, Nl, T, 6]`` candidate trajectories ``[x, y, cos, sin, vx, vy]`` in the
-  agent frame (R = n_ref reference lines, Nl = n_lon longitudinal modes, T = horizon at ``dt``);
+  agent frame (R = n_ref reference lines, Nl = n_lon longitudinal modes, T = horizon at ``dt``), each a
+  learned residual on its anchor: along reference line r at the constant acceleration ``lon_accel[k]``
+  (:func:`anchor_trajectories`; the accelerations are fitted to the logs by pre-training), so the
+  lateral x longitudinal modes mean the same thing before and after training;
 - ``logits`` ``[..., R, Nl]`` candidate scores, ``-1e8`` for candidates on a missing reference line;
 - ``valid`` ``[..., R, Nl]`` bool, the candidate's reference line exists;
 - ``query`` ``[..., R, Nl, D]`` decoder output, the scoring head's input (fine-tuning may re-score
@@ -35,8 +38,10 @@ __all__ = [
     "ScoreHead",
     "TrajectoryHead",
     "Planner",
+    "along_track",
     "anchor_trajectories",
     "constant_velocity",
+    "trim_padding",
     "to_agent",
     "to_world",
 ]
@@ -48,7 +53,10 @@ MASKED_LOGIT = -1e8
 _AGENT_SCALE = (1 / 20, 1 / 20, 1.0, 1.0, 1 / 20, 1 / 20, 1 / 5, 1 / 2, 1 / 5, 1.0)
 _LANE_SCALE = (1 / 20, 1 / 20, 1.0, 1.0)
 _ATTR_SCALE = (1 / 4, 1 / 30)  # lane width [m], speed limit [m/s]
-OUT_SCALE = 10.0  # [m] and [m/s] per unit of the trajectory heads' position / velocity outputs
+# [m] and [m/s] per unit of the trajectory heads' position / velocity residuals: the anchors leave
+# corrections of decimetres to a few metres, and one Adam step moves an output by ~lr x the hidden
+# width units, so a coarser scale would make every step jitter the candidates by decimetres.
+OUT_SCALE = 1.0
 
 
 def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
@@ -80,6 +88,35 @@ def blocked_forward(forward, features: TensorDict, d_model: int) -> TensorDict:
     block = max(1, BLOCK_ELEMENTS // ((points + 1) * d_model))
     out = forward(f) if f.shape[0] <= block else torch.cat([forward(part) for part in f.split(block)])
     return out.reshape(batch)
+
+
+# Per column group: the mask whose columns may be all padding, and the features sharing those columns.
+_TRIM = (
+    ("neighbor_mask", ("neighbors", "neighbor_valid", "neighbor_index"), 1),
+    ("lane_mask", ("lanes", "lane_point_valid", "lane_attr", "lane_index"), 1),
+    ("lane_point_valid", ("lanes",), 2),
+    ("ref_point_valid", ("refs",), 2),
+)
+
+
+def trim_padding(f: TensorDict) -> TensorDict:
+    """``f [B]`` without the trailing neighbour, lane and point columns that are padding in every row.
+
+    Every encoder masks padding out of its pooling and attention, so the outputs for what is present
+    are the same; but a highway scene fills, e.g., 4 of ``n_lanes = 8`` lane slots, and the padding
+    would cost as much as the lanes. Reference lines are kept (their queries are the decoder's)."""
+    if f.shape[0] == 0:
+        return f
+    out = dict(f.items())
+    for mask_key, keys, dim in _TRIM:
+        mask = out[mask_key]
+        used = mask.flatten(0, dim - 1).any(0)  # [columns]
+        n = int(used.nonzero().max()) + 1 if used.any() else 1
+        if n == mask.shape[dim]:
+            continue
+        for k in (mask_key, *keys):
+            out[k] = out[k].narrow(dim, 0, n)
+    return TensorDict(out, batch_size=f.batch_size)
 
 
 class AgentEncoder(nn.Module):
@@ -249,6 +286,15 @@ def constant_velocity(speed: torch.Tensor, horizon: int, dt: float) -> torch.Ten
     return torch.stack([v * t, zeros, ones, zeros, v, zeros], dim=-1)
 
 
+def along_track(speed: torch.Tensor, accel: torch.Tensor, horizon: int, dt: float) -> torch.Tensor:
+    """Distance travelled ``[B, A, T]`` at ``t = dt .. T dt`` from ``speed [B]`` [m/s] at constant
+    acceleration ``accel [A]`` [m/s^2], the speed kept >= 0 (trapezoidal steps)."""
+    t = torch.arange(1, horizon + 1, dtype=speed.dtype, device=speed.device) * dt
+    v = (speed[:, None, None] + accel[:, None] * t).clamp_min(0.0)  # [B, A, T]
+    v_prev = torch.cat([speed[:, None, None].expand(*v.shape[:2], 1), v[..., :-1]], dim=-1)
+    return torch.cumsum((v + v_prev) * (0.5 * dt), dim=-1)
+
+
 def anchor_trajectories(refs: torch.Tensor, ref_point_valid: torch.Tensor, ref_mask: torch.Tensor,
                         speed: torch.Tensor, accel: torch.Tensor, horizon: int, dt: float, spacing: float,
                         lateral_tau: float) -> torch.Tensor:
@@ -266,9 +312,7 @@ def anchor_trajectories(refs: torch.Tensor, ref_point_valid: torch.Tensor, ref_m
     B, R, P, _ = refs.shape
     Nl = accel.shape[0]
     t = torch.arange(1, horizon + 1, dtype=refs.dtype, device=refs.device) * dt  # [T]
-    v = (speed[:, None, None] + accel[:, None] * t).clamp_min(0.0)  # [B, Nl, T]
-    v_prev = torch.cat([speed[:, None, None].expand(B, Nl, 1), v[..., :-1]], dim=-1)
-    s = torch.cumsum((v + v_prev) * (0.5 * dt), dim=-1)  # [B, Nl, T] distance travelled
+    s = along_track(speed, accel, horizon, dt)  # [B, Nl, T]
     last = (ref_point_valid.sum(-1) - 1).clamp_min(0)  # [B, R] last point on the line
     j = torch.minimum((s / spacing).floor().long()[:, None], last[..., None, None])  # [B, R, Nl, T]
     at = refs.gather(2, j.reshape(B, R, Nl * horizon, 1).expand(-1, -1, -1, 4)).view(B, R, Nl, horizon, 4)
@@ -295,8 +339,8 @@ class TrajectoryHead(nn.Module):
         super().__init__()
         self.horizon = horizon
         self.net = mlp(d_model, 2 * d_model, horizon * 6)
-        # Start as the base motion exactly: at OUT_SCALE metres per unit, a default-initialised last
-        # layer would add metres of noise where the base is within decimetres on highway traffic.
+        # Start as the base motion exactly: a default-initialised last layer would add noise where the
+        # base is within decimetres on highway traffic.
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
         self.register_buffer("out_scale", torch.tensor([OUT_SCALE, OUT_SCALE, 1.0, 1.0, OUT_SCALE, OUT_SCALE]),
@@ -353,6 +397,7 @@ class Planner(nn.Module):
                                    self.horizon, self.dt, self.ref_spacing, self.lateral_tau)
 
     def _forward(self, f: TensorDict) -> TensorDict:
+        f = trim_padding(f)
         tokens, token_mask = self.encoder(f)
         ref_mask = f["ref_mask"]
         assert ref_mask.shape[-1] == self.n_ref, f"features have {ref_mask.shape[-1]} references, model {self.n_ref}"

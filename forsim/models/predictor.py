@@ -15,7 +15,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from forsim.features import AgentInput, to_world
-from forsim.models.planner import SceneEncoder, TrajectoryHead, blocked_forward, constant_velocity
+from forsim.models.planner import SceneEncoder, TrajectoryHead, blocked_forward, constant_velocity, trim_padding
 
 __all__ = ["Predictor", "predictor_loss"]
 
@@ -37,6 +37,8 @@ class Predictor(nn.Module):
         return blocked_forward(self._forward, features, self.d_model)
 
     def _forward(self, f: TensorDict) -> TensorDict:
+        K_all = f["neighbors"].shape[1]
+        f = trim_padding(f)
         tokens, _ = self.encoder(f)
         K = f["neighbors"].shape[1]
         now = f["neighbors"][:, :, -1]  # [B, K, F] current frame, centre frame
@@ -47,6 +49,9 @@ class Predictor(nn.Module):
         traj = to_world(local, now[..., AgentInput.X : AgentInput.Y + 1], yaw)
         valid = f["neighbor_mask"]
         traj = traj.masked_fill(~valid[..., None, None], 0.0)
+        if K < K_all:  # neighbour slots that were padding in every row: back as missing
+            traj = F.pad(traj, (0, 0, 0, 0, 0, K_all - K))
+            valid = F.pad(valid, (0, K_all - K))
         return TensorDict(trajectories=traj, valid=valid, batch_size=f.batch_size)
 
 
