@@ -125,6 +125,10 @@ def test_anchor_trajectories_follow_the_reference_line_at_each_acceleration():
     torch.testing.assert_close(out[0, 1, 1, :, 2:4].norm(dim=-1), torch.ones(T))
     # The missing line gets constant velocity.
     torch.testing.assert_close(out[0, 2, 1], cv)
+    # A vehicle rolling backwards (highway-env allows it after hard braking): anchors from standstill.
+    back = anchor_trajectories(refs, pv, mask, torch.tensor([-0.5]), accel, T, dt, 5.0, tau)
+    assert torch.isfinite(back).all() and (back[0, 0, :, :, 0] >= 0).all()
+    assert back[0, 0, 2, -1, 0] > 0 and back[0, 0, 0, -1, 0] == 0
 
 
 def test_untrained_planner_proposes_its_anchors(cfg):

@@ -288,8 +288,10 @@ def constant_velocity(speed: torch.Tensor, horizon: int, dt: float) -> torch.Ten
 
 def along_track(speed: torch.Tensor, accel: torch.Tensor, horizon: int, dt: float) -> torch.Tensor:
     """Distance travelled ``[B, A, T]`` at ``t = dt .. T dt`` from ``speed [B]`` [m/s] at constant
-    acceleration ``accel [A]`` [m/s^2], the speed kept >= 0 (trapezoidal steps)."""
+    acceleration ``accel [A]`` [m/s^2], the speed kept >= 0 (trapezoidal steps; a vehicle rolling
+    backwards, which highway-env allows after hard braking, starts from 0)."""
     t = torch.arange(1, horizon + 1, dtype=speed.dtype, device=speed.device) * dt
+    speed = speed.clamp_min(0.0)
     v = (speed[:, None, None] + accel[:, None] * t).clamp_min(0.0)  # [B, A, T]
     v_prev = torch.cat([speed[:, None, None].expand(*v.shape[:2], 1), v[..., :-1]], dim=-1)
     return torch.cumsum((v + v_prev) * (0.5 * dt), dim=-1)
