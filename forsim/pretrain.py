@@ -46,7 +46,7 @@ from forsim.sim import agent_state, state_to_points
 
 log = logging.getLogger(__name__)
 
-PRETRAIN_VERSION = 6  # 6: residuals on anchors fitted for minADE, modes assigned by anchor, L1 positions
+PRETRAIN_VERSION = 8  # 8: residuals on anchors fitted for minADE (0.4 m/s^2 apart), assigned by anchor
 # The model keys a checkpoint must agree on to be loaded into a model built from cfg.model.
 MODEL_KEYS = ("d_model", "n_heads", "encoder_layers", "decoder_layers", "n_ref", "n_lon", "horizon",
               "n_neighbors", "n_lanes", "lane_points", "lane_spacing", "ref_points", "ref_spacing", "lateral_tau")
@@ -125,13 +125,15 @@ def batch(logs: TensorDict, pairs: torch.Tensor, cfg_model) -> TensorDict:
 
 
 def fit_lon_accel(target: torch.Tensor, speed: torch.Tensor, n_lon: int, dt: float, lo: float = -4.0,
-                  hi: float = 2.0, step: float = 0.05, iters: int = 20) -> torch.Tensor:
+                  hi: float = 2.0, step: float = 0.05, min_separation: float = 0.4, iters: int = 20) -> torch.Tensor:
     """The longitudinal modes' anchor accelerations [m/s^2], ``[n_lon]`` ascending, chosen on a grid
     (``lo .. hi`` every ``step``) to minimise the anchors' own longitudinal minADE over the samples:
     mean over samples of ``min_k mean_t |x(t) - s_k(t)|``, ``s_k`` the distance along the line at
-    acceleration k (:func:`~forsim.models.planner.along_track`). That is k-medoids under the measure
-    the planner is judged by; k-means of fitted accelerations would spend modes on the rare hard
-    braking instead of the dense small corrections. Coordinate descent from the quantiles of the
+    acceleration k (:func:`~forsim.models.planner.along_track`), with the modes at least
+    ``min_separation`` apart. That is k-medoids under the measure the planner is judged by. The
+    separation keeps each mode a distinct behaviour: without it two modes land within 0.1 m/s^2 of
+    cruising, their scores' target is a coin toss, and a closed-loop policy that keeps picking the
+    slower twin drifts several m/s below the traffic. Coordinate descent from the quantiles of the
     samples' least-squares constant accelerations. target ``[b, T, 6]`` agent frame, speed ``[b]``."""
     T = target.shape[1]
     t = torch.arange(1, T + 1, dtype=target.dtype) * dt
@@ -148,7 +150,8 @@ def fit_lon_accel(target: torch.Tensor, speed: torch.Tensor, n_lon: int, dt: flo
             others = pick[torch.arange(n_lon) != k]
             best_other = cost[:, others].amin(-1, keepdim=True) if len(others) else torch.full_like(cost[:, :1],
                                                                                                    torch.inf)
-            pick[k] = torch.minimum(best_other, cost).mean(0).argmin()
+            far = ((grid[:, None] - grid[others]).abs() >= min_separation - 1e-6).all(-1)
+            pick[k] = torch.where(far, torch.minimum(best_other, cost).mean(0), torch.inf).argmin()
         if torch.equal(pick, before):
             break
     return grid[pick].sort().values

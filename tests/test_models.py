@@ -125,6 +125,11 @@ def test_anchor_trajectories_follow_the_reference_line_at_each_acceleration():
     torch.testing.assert_close(out[0, 1, 1, :, 2:4].norm(dim=-1), torch.ones(T))
     # The missing line gets constant velocity.
     torch.testing.assert_close(out[0, 2, 1], cv)
+    # A line whose first points are missing (a lane starting ahead) is extended straight back to them.
+    late = pv.clone()
+    late[0, 1, :3] = False
+    shifted = anchor_trajectories(refs * late[..., None], late, mask, torch.tensor([10.0]), accel, T, dt, 5.0, tau)
+    torch.testing.assert_close(shifted, out)
     # A vehicle rolling backwards (highway-env allows it after hard braking): anchors from standstill.
     back = anchor_trajectories(refs, pv, mask, torch.tensor([-0.5]), accel, T, dt, 5.0, tau)
     assert torch.isfinite(back).all() and (back[0, 0, :, :, 0] >= 0).all()

@@ -315,12 +315,18 @@ def anchor_trajectories(refs: torch.Tensor, ref_point_valid: torch.Tensor, ref_m
     Nl = accel.shape[0]
     t = torch.arange(1, horizon + 1, dtype=refs.dtype, device=refs.device) * dt  # [T]
     s = along_track(speed, accel, horizon, dt)  # [B, Nl, T]
-    last = (ref_point_valid.sum(-1) - 1).clamp_min(0)  # [B, R] last point on the line
-    j = torch.minimum((s / spacing).floor().long()[:, None], last[..., None, None])  # [B, R, Nl, T]
+    # The line's valid points (a neighbouring lane may start ahead of the agent or end within the
+    # window): positions before the first or past the last extend it straight.
+    point = torch.arange(P, device=refs.device)
+    first = torch.where(ref_point_valid, point, P - 1).amin(-1)  # [B, R]
+    last = torch.where(ref_point_valid, point, 0).amax(-1)
+    j = (s / spacing).floor().long()[:, None]  # [B, 1, Nl, T]
+    j = torch.maximum(torch.minimum(j, last[..., None, None]), first[..., None, None])  # [B, R, Nl, T]
     at = refs.gather(2, j.reshape(B, R, Nl * horizon, 1).expand(-1, -1, -1, 4)).view(B, R, Nl, horizon, 4)
     u = at[..., 2:4]
     normal = torch.stack([-u[..., 1], u[..., 0]], dim=-1)
-    offset = -(refs[:, :, 0, :2] * torch.stack([-refs[:, :, 0, 3], refs[:, :, 0, 2]], -1)).sum(-1)  # [B, R]
+    p0 = refs.gather(2, first[..., None, None].expand(-1, -1, 1, 4)).squeeze(2)  # [B, R, 4]
+    offset = -(p0[..., :2] * torch.stack([-p0[..., 3], p0[..., 2]], -1)).sum(-1)  # [B, R] agent's side of the line
     decay = torch.exp(-t / lateral_tau)  # [T]
     pos = (at[..., :2] + (s[:, None] - j * spacing)[..., None] * u
            + normal * (offset[..., None, None] * decay)[..., None])  # [B, R, Nl, T, 2]
