@@ -148,8 +148,8 @@ def fit_lon_accel(target: torch.Tensor, speed: torch.Tensor, n_lon: int, dt: flo
         before = pick.clone()
         for k in range(n_lon):
             others = pick[torch.arange(n_lon) != k]
-            best_other = cost[:, others].amin(-1, keepdim=True) if len(others) else torch.full_like(cost[:, :1],
-                                                                                                   torch.inf)
+            # Each sample's best other mode (+inf when there is none), against every grid choice for mode k.
+            best_other = torch.cat([cost[:, others], torch.full_like(cost[:, :1], torch.inf)], 1).amin(-1, True)
             far = ((grid[:, None] - grid[others]).abs() >= min_separation - 1e-6).all(-1)
             pick[k] = torch.where(far, torch.minimum(best_other, cost).mean(0), torch.inf).argmin()
         if torch.equal(pick, before):

@@ -369,7 +369,8 @@ def default_lon_accel(n_lon: int) -> torch.Tensor:
 
 class Planner(nn.Module):
     """Pluto-style planner (see the module docstring for inputs and outputs). Sizes as in
-    ``conf/model/*.yaml``; ``dt`` [s] between trajectory points (the constant-velocity prior)."""
+    ``conf/model/*.yaml``; ``dt`` [s] between trajectory points, ``ref_spacing`` [m] between
+    reference-line points and ``lateral_tau`` [s] shape the anchors (:func:`anchor_trajectories`)."""
 
     def __init__(self, d_model: int = 64, n_heads: int = 4, encoder_layers: int = 2, decoder_layers: int = 2,
                  n_ref: int = 3, n_lon: int = 4, horizon: int = 40, dt: float = 0.1, dropout: float = 0.0,
