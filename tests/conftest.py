@@ -14,10 +14,12 @@ def compose_cfg(*overrides: str):
 
 def varied_heads(model: torch.nn.Module) -> torch.nn.Module:
     """``model`` (a planner or predictor) with its trajectory heads' last layers at torch's default
-    random init: untrained heads start as exact constant velocity, which makes every candidate, and
-    a re-prediction from a constant-velocity state, the same motion; tests of choosing between
-    candidates or of re-predicting need them to differ."""
-    for head in (m for m in model.modules() if type(m).__name__ == "TrajectoryHead"):
+    random init. Untrained heads output their base motion exactly (the planner's anchors, the
+    predictor's constant velocity), so a re-prediction from a state reached by that motion repeats
+    it; tests of choosing between candidates or of re-predicting need outputs that vary with the input."""
+    from forsim.models.planner import TrajectoryHead
+
+    for head in (m for m in model.modules() if isinstance(m, TrajectoryHead)):
         head.net[-1].reset_parameters()
     return model
 

@@ -248,7 +248,8 @@ def test_metrics_of_a_real_evaluation_log(tiny_cfg, one_thread):
     from forsim.policy import TrafficPolicy
 
     torch.manual_seed(0)
-    # Untrained with random heads: any policy will do, but constant velocity would make every speed equal.
+    # Untrained with random heads: any policy will do, but exact constant-acceleration anchors could keep
+    # every CBV speed equal over the short episode.
     planner = varied_heads(Planner.from_cfg(tiny_cfg.model, dt=float(tiny_cfg.env.dt))).eval()
     env = make_env(tiny_cfg, duration=2.0)
     log = run_episodes(env, TrafficPolicy(planner, tiny_cfg.model), [500_000], progress=False)
