@@ -49,7 +49,8 @@ def validate(cfg: DictConfig) -> None:
     for key in ("env.n_cbv", "env.scene.max_agents", "env.scene.history", "env.scene.max_lanes",
                 "model.d_model", "model.n_heads", "model.encoder_layers", "model.decoder_layers",
                 "model.n_ref", "model.n_lon", "model.horizon", "model.n_neighbors", "model.n_lanes",
-                "model.lane_points", "model.ref_points",
+                "model.lane_points", "model.ref_points", "model.history_frames",
+                "model.predictor.d_model", "model.predictor.n_heads", "model.predictor.encoder_layers",
                 "budget.demos.episodes", "budget.pretrain.epochs", "budget.pretrain.batch_size",
                 "budget.finetune.iterations", "budget.finetune.steps_per_iteration",
                 "budget.finetune.epochs", "budget.finetune.batch_size", "budget.eval.episodes"):
@@ -68,9 +69,14 @@ def validate(cfg: DictConfig) -> None:
     if isinstance(radius, int | float) and isinstance(release, int | float) and release < radius:
         problems.append(f"env.cbv_release_radius={release} is below env.cbv_radius={radius}: "
                         "a CBV would be released as soon as it is chosen")
-    d_model, heads = get("model.d_model"), get("model.n_heads")
-    if isinstance(d_model, int) and isinstance(heads, int) and heads > 0 and d_model % heads:
-        problems.append(f"model.d_model={d_model} is not divisible by model.n_heads={heads}")
+    frames, history = get("model.history_frames"), get("env.scene.history")
+    if isinstance(frames, int) and isinstance(history, int) and frames > history:
+        problems.append(f"model.history_frames={frames} exceeds env.scene.history={history}: the scenes keep "
+                        f"{history} frames per agent (lower model.history_frames or raise env.scene.history)")
+    for prefix in ("model", "model.predictor"):
+        d_model, heads = get(f"{prefix}.d_model"), get(f"{prefix}.n_heads")
+        if isinstance(d_model, int) and isinstance(heads, int) and heads > 0 and d_model % heads:
+            problems.append(f"{prefix}.d_model={d_model} is not divisible by {prefix}.n_heads={heads}")
     if get("model.n_ref") is not None and get("model.n_ref") > 3:
         problems.append(f"model.n_ref={get('model.n_ref')}: reference lines are the current, left and "
                         "right lanes, so at most 3")

@@ -79,14 +79,20 @@ def _mask_relu_max(h: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tens
 BLOCK_ELEMENTS = 1 << 20
 
 
-def blocked_forward(forward, features: TensorDict, d_model: int) -> TensorDict:
+def blocked_forward(forward, features: TensorDict, d_model: int, reduce=None) -> TensorDict:
     """``forward(f)`` on ``features`` (any batch dims) flattened to ``[B]`` and split into blocks of
-    scenes; the result has ``features``' batch dims."""
+    scenes; with ``reduce``, each block's output is replaced by ``reduce(f_block, out_block)`` (a
+    TensorDict ``[b]``) before the blocks are joined. The result has ``features``' batch dims."""
     batch = features.batch_size
     f = features.reshape(-1) if features.batch_dims != 1 else features
     points = max(f["neighbors"].shape[1:3].numel(), f["lanes"].shape[1:3].numel(), f["refs"].shape[1:3].numel())
     block = max(1, BLOCK_ELEMENTS // ((points + 1) * d_model))
-    out = forward(f) if f.shape[0] <= block else torch.cat([forward(part) for part in f.split(block)])
+
+    def run(part: TensorDict) -> TensorDict:
+        out = forward(part)
+        return out if reduce is None else reduce(part, out)
+
+    out = run(f) if f.shape[0] <= block else torch.cat([run(part) for part in f.split(block)])
     return out.reshape(batch)
 
 
@@ -120,21 +126,31 @@ def trim_padding(f: TensorDict) -> TensorDict:
 
 
 class AgentEncoder(nn.Module):
-    """Temporal agent encoder: per-frame MLP on (features, frame time), max-pooled over the valid
-    frames, then an MLP. ``[B, A, H, AGENT_FEATURES]``, ``[B, A, H]`` -> ``[B, A, D]``."""
+    """Temporal agent encoder: an MLP on the agent's newest ``frames`` frames stacked in time order
+    (per frame its features and a valid flag, missing frames zeroed), then an MLP.
+    ``[B, A, H, AGENT_FEATURES]``, ``[B, A, H]`` -> ``[B, A, D]``; a history shorter than ``frames``
+    counts as missing frames before the oldest.
 
-    def __init__(self, d_model: int):
+    One wide matmul per agent instead of a per-frame MLP pooled over time: the frame order is in the
+    weights, and the virtual world calls this on every branch at every re-plan, where the per-frame
+    activations (``H`` times as many) cost most of the encoder."""
+
+    def __init__(self, d_model: int, frames: int):
         super().__init__()
+        self.frames = frames
         self.register_buffer("scale", torch.tensor(_AGENT_SCALE), persistent=False)
-        self.frame = mlp(AGENT_FEATURES + 1, d_model, d_model)
+        self.history = mlp(frames * (AGENT_FEATURES + 1), d_model, d_model)
         self.out = mlp(d_model, d_model, d_model)
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         H = x.shape[-2]
-        # Frame time relative to the current frame, in units of 10 frames (~1 s at 10 Hz).
-        t = (torch.arange(H, device=x.device, dtype=x.dtype) - (H - 1)) / 10.0
-        x = torch.cat([x * self.scale, t[:, None].expand(*x.shape[:-1], 1)], dim=-1)
-        return self.out(_mask_relu_max(self.frame(x), valid, dim=-2))
+        if H >= self.frames:
+            x, valid = x[..., H - self.frames:, :], valid[..., H - self.frames:]
+        else:
+            x, valid = F.pad(x, (0, 0, self.frames - H, 0)), F.pad(valid, (self.frames - H, 0))
+        flag = valid.unsqueeze(-1).to(x.dtype)
+        x = torch.cat([x * self.scale * flag, flag], dim=-1).flatten(-2)  # [B, A, frames * (F + 1)]
+        return self.out(self.history(x))
 
 
 class PolylineEncoder(nn.Module):
@@ -192,6 +208,22 @@ class Attention(nn.Module):
                                              dropout_p=self.dropout if self.training else 0.0)
         return self.o(out.transpose(1, 2).reshape(B, Lq, D))
 
+    def axial(self, x: torch.Tensor, dim: int, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Self-attention along one short axis ``dim`` of ``x [B, ..., D]`` (every other axis a batch
+        axis), ``key_mask`` broadcastable to the scores ``[B, ..., Lq, Lk, ..., heads]`` (query axis
+        ``dim``, key axis ``dim + 1``; True = attend). The same attention as ``forward`` on ``x`` moved
+        to ``[B', L, D]``, without the moves: for the decoder's 3 references and 4 modes,
+        ``scaled_dot_product_attention``'s cost per (row, head) and the transposes dominate, and
+        broadcast products are ~1.5x faster."""
+        h = self.n_heads
+        dh = x.shape[-1] // h
+        q, k, v = self.qkv(x).unflatten(-1, (3, h, dh)).unbind(-3)  # [B, ..., h, dh] each
+        s = (q.unsqueeze(dim + 1) * k.unsqueeze(dim)).sum(-1).mul_(dh ** -0.5)
+        if key_mask is not None:
+            s = s.masked_fill(~key_mask, -torch.inf)
+        p = F.dropout(s.softmax(dim + 1), self.dropout, self.training)
+        return self.o((p.unsqueeze(-1) * v.unsqueeze(dim)).sum(dim + 1).flatten(-2))
+
 
 class EncoderLayer(nn.Module):
     """Pre-norm Transformer encoder layer: ``[B, L, D]``, key mask ``[B, L]`` -> ``[B, L, D]``."""
@@ -215,9 +247,9 @@ class SceneEncoder(nn.Module):
     Returns ``tokens [B, 1 + K + M, D]`` (centre first, then neighbours, then lanes) and their mask
     ``[B, 1 + K + M]``; the centre token is always valid, so no attention row is empty."""
 
-    def __init__(self, d_model: int, n_heads: int, n_layers: int, dropout: float = 0.0):
+    def __init__(self, d_model: int, n_heads: int, n_layers: int, dropout: float = 0.0, history_frames: int = 10):
         super().__init__()
-        self.agent = AgentEncoder(d_model)
+        self.agent = AgentEncoder(d_model, history_frames)
         self.lane = PolylineEncoder(d_model)
         self.type_emb = nn.Parameter(torch.randn(3, d_model) * 0.02)  # centre, neighbour, lane
         self.layers = nn.ModuleList(EncoderLayer(d_model, n_heads, dropout) for _ in range(n_layers))
@@ -254,11 +286,8 @@ class DecoderLayer(nn.Module):
     def forward(self, q: torch.Tensor, ref_mask: torch.Tensor, tokens: torch.Tensor,
                 token_mask: torch.Tensor) -> torch.Tensor:
         B, R, Nl, D = q.shape
-        y = self.norms[0](q).transpose(1, 2).reshape(B * Nl, R, D)
-        m = ref_mask.repeat_interleave(Nl, dim=0)
-        q = q + self.drop(self.ref_attn(y, key_mask=m)).view(B, Nl, R, D).transpose(1, 2)
-        y = self.norms[1](q).reshape(B * R, Nl, D)
-        q = q + self.drop(self.mode_attn(y)).view(B, R, Nl, D)
+        q = q + self.drop(self.ref_attn.axial(self.norms[0](q), 1, ref_mask[:, None, :, None, None]))
+        q = q + self.drop(self.mode_attn.axial(self.norms[1](q), 2))
         y = self.norms[2](q).reshape(B, R * Nl, D)
         q = q + self.drop(self.cross_attn(y, tokens, token_mask)).view(B, R, Nl, D)
         return q + self.drop(self.ffn(self.norms[3](q)))
@@ -281,9 +310,11 @@ def constant_velocity(speed: torch.Tensor, horizon: int, dt: float) -> torch.Ten
     """Constant-velocity motion along the x axis of the agent's own frame: ``speed [...]`` [m/s] ->
     points ``[..., T, 6]`` ``[v t, 0, 1, 0, v, 0]`` at ``t = dt .. T dt``."""
     t = torch.arange(1, horizon + 1, dtype=speed.dtype, device=speed.device) * dt
-    v = speed[..., None].expand(*speed.shape, horizon)
-    zeros, ones = torch.zeros_like(v), torch.ones_like(v)
-    return torch.stack([v * t, zeros, ones, zeros, v, zeros], dim=-1)
+    per_speed = torch.zeros(horizon, 6, dtype=speed.dtype, device=speed.device)  # [t, 0, 0, 0, 1, 0]
+    per_speed[:, 0], per_speed[:, 4] = t, 1.0
+    fixed = torch.zeros(horizon, 6, dtype=speed.dtype, device=speed.device)  # [0, 0, 1, 0, 0, 0]
+    fixed[:, 2] = 1.0
+    return torch.addcmul(fixed, speed[..., None, None], per_speed)  # one pass over the output
 
 
 def along_track(speed: torch.Tensor, accel: torch.Tensor, horizon: int, dt: float) -> torch.Tensor:
@@ -309,34 +340,37 @@ def anchor_trajectories(refs: torch.Tensor, ref_point_valid: torch.Tensor, ref_m
     The distance along the line follows ``v(t) = max(v0 + a t, 0)``; the lateral offset from the line
     decays as ``exp(-t / lateral_tau)`` (highway-env's lateral controller is first order, tau 0.6 s,
     behind a 0.2 s heading lag), so a neighbour's reference line is a lane change. Velocities and
-    headings are the finite differences of the positions. Missing lines get constant velocity.
+    headings are the finite differences of the positions. A missing line is replaced by the agent's own
+    axis driven at constant speed: constant-velocity motion (from standstill if rolling backwards).
+    Points and directions are complex numbers inside (one multiply places a point on the line).
     """
     B, R, P, _ = refs.shape
-    Nl = accel.shape[0]
     t = torch.arange(1, horizon + 1, dtype=refs.dtype, device=refs.device) * dt  # [T]
-    s = along_track(speed, accel, horizon, dt)  # [B, Nl, T]
+    present = ref_mask[..., None, None]
+    s = torch.where(present, along_track(speed, accel, horizon, dt)[:, None],
+                    along_track(speed, accel.new_zeros(1), horizon, dt)[:, None])  # [B, R, Nl, T]
+    point = torch.arange(P, device=refs.device)
+    axis = torch.zeros(P, 4, dtype=refs.dtype, device=refs.device)  # [j * spacing, 0, 1, 0]
+    axis[:, 0], axis[:, 2] = point * spacing, 1.0
+    refs = torch.where(present, refs, axis)
+    ref_point_valid = ref_point_valid | ~ref_mask[..., None]
     # The line's valid points (a neighbouring lane may start ahead of the agent or end within the
     # window): positions before the first or past the last extend it straight.
-    point = torch.arange(P, device=refs.device)
     first = torch.where(ref_point_valid, point, P - 1).amin(-1)  # [B, R]
     last = torch.where(ref_point_valid, point, 0).amax(-1)
-    j = (s / spacing).floor().long()[:, None]  # [B, 1, Nl, T]
+    j = (s / spacing).floor().long()
     j = torch.maximum(torch.minimum(j, last[..., None, None]), first[..., None, None])  # [B, R, Nl, T]
-    at = refs.gather(2, j.reshape(B, R, Nl * horizon, 1).expand(-1, -1, -1, 4)).view(B, R, Nl, horizon, 4)
-    u = at[..., 2:4]
-    normal = torch.stack([-u[..., 1], u[..., 0]], dim=-1)
+    Nl = j.shape[2]
+    at = refs.gather(2, j.reshape(B, R, Nl * horizon, 1).expand(-1, -1, -1, 4))
+    at = torch.view_as_complex(at.view(B, R, Nl, horizon, 2, 2))  # [..., T, 2]: the line's point, direction
     p0 = refs.gather(2, first[..., None, None].expand(-1, -1, 1, 4)).squeeze(2)  # [B, R, 4]
-    offset = -(p0[..., :2] * torch.stack([-p0[..., 3], p0[..., 2]], -1)).sum(-1)  # [B, R] agent's side of the line
-    decay = torch.exp(-t / lateral_tau)  # [T]
-    pos = (at[..., :2] + (s[:, None] - j * spacing)[..., None] * u
-           + normal * (offset[..., None, None] * decay)[..., None])  # [B, R, Nl, T, 2]
-    prev = torch.cat([torch.zeros_like(pos[..., :1, :]), pos[..., :-1, :]], dim=-2)
-    vel = (pos - prev) / dt
-    norm = vel.norm(dim=-1, keepdim=True)
-    heading = torch.where(norm > 1e-3, vel / norm.clamp_min(1e-3), u)
-    anchor = torch.cat([pos, heading, vel], dim=-1)
-    cv = constant_velocity(speed, horizon, dt)[:, None, None]
-    return torch.where(ref_mask[..., None, None, None], anchor, cv)
+    offset = p0[..., 0] * p0[..., 3] - p0[..., 1] * p0[..., 2]  # [B, R] the agent's side of the line (left +)
+    along = torch.complex(s - j * spacing, offset[..., None, None] * torch.exp(-t / lateral_tau))
+    pos = at[..., 0] + at[..., 1] * along  # [B, R, Nl, T]
+    vel = torch.diff(pos, dim=-1, prepend=pos.new_zeros(*pos.shape[:-1], 1)) / dt
+    norm = torch.hypot(vel.real, vel.imag)  # (complex abs is ~5x slower on CPU)
+    heading = torch.where(norm > 1e-3, vel / norm.clamp_min(1e-3), at[..., 1])
+    return torch.view_as_real(torch.stack([pos, heading, vel], dim=-1)).flatten(-2)
 
 
 class TrajectoryHead(nn.Module):
@@ -358,8 +392,11 @@ class TrajectoryHead(nn.Module):
         raw = self.net(x).unflatten(-1, (self.horizon, 6))
         traj = torch.addcmul(base, raw, self.out_scale)
         heading = traj[..., 2:4]
-        return torch.cat([traj[..., :2], heading / heading.norm(dim=-1, keepdim=True).clamp_min(1e-6),
-                          traj[..., 4:]], dim=-1)
+        unit = heading / torch.hypot(heading[..., :1], heading[..., 1:]).clamp_min(1e-6)  # hypot: 1.5x vector_norm on pairs
+        if torch.is_grad_enabled() and traj.requires_grad:  # autograd keeps `heading` for the norm's backward
+            return torch.cat([traj[..., :2], unit, traj[..., 4:]], dim=-1)
+        heading.copy_(unit)  # inference (the forward simulation): in place, no second copy of every point
+        return traj
 
 
 def default_lon_accel(n_lon: int) -> torch.Tensor:
@@ -369,19 +406,20 @@ def default_lon_accel(n_lon: int) -> torch.Tensor:
 
 class Planner(nn.Module):
     """Pluto-style planner (see the module docstring for inputs and outputs). Sizes as in
-    ``conf/model/*.yaml``; ``dt`` [s] between trajectory points, ``ref_spacing`` [m] between
+    ``conf/model/*.yaml`` (``history_frames``: the newest frames of each agent's history the encoder
+    reads); ``dt`` [s] between trajectory points, ``ref_spacing`` [m] between
     reference-line points and ``lateral_tau`` [s] shape the anchors (:func:`anchor_trajectories`)."""
 
     def __init__(self, d_model: int = 64, n_heads: int = 4, encoder_layers: int = 2, decoder_layers: int = 2,
                  n_ref: int = 3, n_lon: int = 4, horizon: int = 40, dt: float = 0.1, dropout: float = 0.0,
-                 ref_spacing: float = 5.0, lateral_tau: float = 0.8):
+                 ref_spacing: float = 5.0, lateral_tau: float = 0.8, history_frames: int = 10):
         super().__init__()
         self.d_model, self.n_ref, self.n_lon, self.horizon = d_model, n_ref, n_lon, horizon
         self.dt, self.ref_spacing, self.lateral_tau = dt, ref_spacing, lateral_tau
         # Each longitudinal mode's anchor acceleration [m/s^2]; pre-training fits them to the logs
         # (``forsim.pretrain.fit_lon_accel``) and they travel with the weights.
         self.register_buffer("lon_accel", default_lon_accel(n_lon))
-        self.encoder = SceneEncoder(d_model, n_heads, encoder_layers, dropout)
+        self.encoder = SceneEncoder(d_model, n_heads, encoder_layers, dropout, history_frames)
         self.ref_encoder = PolylineEncoder(d_model)
         self.lon_queries = nn.Parameter(torch.randn(n_lon, d_model) / math.sqrt(d_model))
         self.decoder = nn.ModuleList(DecoderLayer(d_model, n_heads, dropout) for _ in range(decoder_layers))
@@ -394,10 +432,14 @@ class Planner(nn.Module):
         return cls(d_model=cfg_model.d_model, n_heads=cfg_model.n_heads, encoder_layers=cfg_model.encoder_layers,
                    decoder_layers=cfg_model.decoder_layers, n_ref=cfg_model.n_ref, n_lon=cfg_model.n_lon,
                    horizon=cfg_model.horizon, dt=dt, dropout=cfg_model.get("dropout", 0.0),
-                   ref_spacing=cfg_model.ref_spacing, lateral_tau=cfg_model.get("lateral_tau", 0.8))
+                   ref_spacing=cfg_model.ref_spacing, lateral_tau=cfg_model.get("lateral_tau", 0.8),
+                   history_frames=cfg_model.history_frames)
 
-    def forward(self, features: TensorDict) -> TensorDict:
-        return blocked_forward(self._forward, features, self.d_model)
+    def forward(self, features: TensorDict, reduce=None) -> TensorDict:
+        """The outputs for ``features``; ``reduce``, optional, maps each block's ``(features, outputs)``
+        to what is kept of it (the forward simulation keeps each branch's selected candidate, so the
+        candidates of thousands of branches never exist all at once)."""
+        return blocked_forward(self._forward, features, self.d_model, reduce)
 
     def anchors(self, f: TensorDict) -> torch.Tensor:
         """The candidates' anchor trajectories ``[B, R, Nl, T, 6]`` (see :func:`anchor_trajectories`)."""

@@ -1,7 +1,7 @@
 """Agent predictor: horizon-T trajectories of the K neighbours of a centre agent, one call for all.
 
 Same featurized input as the planner (:func:`forsim.features.featurize`) and the same encoder design
-(its own weights). Each neighbour's encoded token goes through an MLP that predicts its trajectory in
+(its own weights and sizes: ``model.predictor`` in the config). Each neighbour's encoded token goes through an MLP that predicts its trajectory in
 the neighbour's own current frame (a residual on constant-velocity motion), which is then moved to
 the centre agent's frame. Output TensorDict (batch ``[...]``): ``trajectories [..., K, T, 6]``
 (``[x, y, cos, sin, vx, vy]``, centre-agent frame, 0 for missing neighbours) and ``valid [..., K]``.
@@ -22,16 +22,18 @@ __all__ = ["Predictor", "predictor_loss"]
 
 class Predictor(nn.Module):
     def __init__(self, d_model: int = 64, n_heads: int = 4, encoder_layers: int = 2, horizon: int = 40,
-                 dt: float = 0.1, dropout: float = 0.0):
+                 dt: float = 0.1, dropout: float = 0.0, history_frames: int = 10):
         super().__init__()
         self.d_model, self.horizon, self.dt = d_model, horizon, dt
-        self.encoder = SceneEncoder(d_model, n_heads, encoder_layers, dropout)
+        self.encoder = SceneEncoder(d_model, n_heads, encoder_layers, dropout, history_frames)
         self.head = TrajectoryHead(d_model, horizon)
 
     @classmethod
     def from_cfg(cls, cfg_model, dt: float = 0.1) -> Predictor:
-        return cls(d_model=cfg_model.d_model, n_heads=cfg_model.n_heads, encoder_layers=cfg_model.encoder_layers,
-                   horizon=cfg_model.horizon, dt=dt, dropout=cfg_model.get("dropout", 0.0))
+        sizes = cfg_model.predictor
+        return cls(d_model=sizes.d_model, n_heads=sizes.n_heads, encoder_layers=sizes.encoder_layers,
+                   horizon=cfg_model.horizon, dt=dt, dropout=cfg_model.get("dropout", 0.0),
+                   history_frames=cfg_model.history_frames)
 
     def forward(self, features: TensorDict) -> TensorDict:
         return blocked_forward(self._forward, features, self.d_model)

@@ -8,3 +8,7 @@ n_heads: 8
 encoder_layers: 4
 decoder_layers: 4
 n_lon: 12
+predictor:
+  d_model: 64
+  n_heads: 4
+  encoder_layers: 2
