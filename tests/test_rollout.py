@@ -96,7 +96,7 @@ class ScriptedPlanner(nn.Module):
         super().__init__()
         self.favour, self.perm, self.permute_from, self.calls = favour, list(perm), permute_from, 0
 
-    def forward(self, f: TensorDict) -> TensorDict:
+    def forward(self, f: TensorDict, reduce=None) -> TensorDict:
         self.calls += 1
         origin = f["origin"]
         A = origin.shape[0]
@@ -106,8 +106,9 @@ class ScriptedPlanner(nn.Module):
         logits = torch.zeros(A, 6)
         logits[:, self.favour(self.calls)] = 1.0
         local = to_agent(world, origin[:, None, :2], origin[:, None, 2])
-        return TensorDict(trajectories=local.view(A, 3, 2, T, 6), logits=logits.view(A, 3, 2),
-                          valid=torch.ones(A, 3, 2, dtype=torch.bool), batch_size=[A])
+        out = TensorDict(trajectories=local.view(A, 3, 2, T, 6), logits=logits.view(A, 3, 2),
+                         valid=torch.ones(A, 3, 2, dtype=torch.bool), batch_size=[A])
+        return out if reduce is None else reduce(f, out)
 
 
 class Counting(nn.Module):
@@ -117,9 +118,9 @@ class Counting(nn.Module):
         super().__init__()
         self.inner, self.calls = inner, 0
 
-    def forward(self, f):
+    def forward(self, f, **kwargs):
         self.calls += 1
-        return self.inner(f)
+        return self.inner(f, **kwargs)
 
 
 def make_sim(cfg, center, others, planner=None, predictor=None, reward="dense"):

@@ -19,8 +19,9 @@ One virtual world per branch (real state b, candidate g). The loop runs over vir
   shared by the G branches through broadcasting (``lanes [B, 1, L, P, 2]`` views).
 - Frame 0: branch g follows its own candidate g, its *reference*. Every ``replan_period`` (the centre
   paradigm's virtual step) after that, the re-planning paradigms featurize all live branches once, call
-  the planner once for all of them (candidates moved to the world frame with ``to_world``) and select
-  (``center.py``); PID + bicycle then track the selection, the trajectory point index given to the PID
+  the planner once for all of them and select (``center.py``; candidates moved to the world frame with
+  ``to_world``, block by block inside the planner call through its ``reduce``, so only each branch's
+  chosen candidate is kept); PID + bicycle then track the selection, the trajectory point index given to the PID
   being the frames since that plan was made, the PID windows kept across re-plans (RIFT does).
   ``perfect_tracking`` puts the centre on the reference's points, ``trajectory_tracking`` tracks the
   reference for the whole horizon: neither calls the planner.
@@ -62,6 +63,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import logging
 import math
 import time
@@ -185,8 +187,8 @@ class ForwardSimulator:
     Args:
         center: centre-agent paradigm (``cfg.rollout``); its ``replan_period`` is the virtual step.
         others: other-agent paradigm (``cfg.others``).
-        planner: frozen ``Planner`` (or any module with its input / output format); may be None when the
-            centre paradigm never re-plans and ``plan`` is not used.
+        planner: frozen ``Planner`` (or any module with its input / output format and its ``reduce``
+            argument); may be None when the centre paradigm never re-plans and ``plan`` is not used.
         predictor: frozen ``Predictor``; may be None under ``constant_action``.
         reward: the ``RewardModel``.
         cfg_model: ``cfg.model`` (the featurizer's sizes).
@@ -343,15 +345,16 @@ class ForwardSimulator:
                         stats["featurize_s"] += time.perf_counter() - t0
                 if replan and feats is not None:
                     t0 = time.perf_counter()
-                    cand, logits, cvalid = world_candidates(feats, self.planner(feats))
+                    inputs = feats.copy()
+                    inputs["reference"] = references.reshape(B * G, Tc, 6)[rows]
+                    inputs["reference_index"] = reference_index.reshape(-1)[rows]
+                    picked = self.planner(inputs, reduce=functools.partial(self._follow, elapsed=f))
                     stats["planner_s"] += time.perf_counter() - t0
                     stats["planner_calls"] += 1
                     stats["planner_rows"] += len(rows)
-                    ref = references.reshape(B * G, Tc, 6)[rows]
-                    pick = cp.select(logits, cvalid, cand, ref, reference_index.reshape(-1)[rows], f)
-                    plan.view(B * G, Tc, 6)[rows] = cand[torch.arange(len(rows), device=dev), pick]
+                    plan.view(B * G, Tc, 6)[rows] = picked["plan"]
                     plan_start.view(-1)[rows] = f
-                    chosen.view(B * G, R)[rows, r] = pick
+                    chosen.view(B * G, R)[rows, r] = picked["pick"]
                 if repredict and r == 0:
                     t0 = time.perf_counter()
                     feats0 = featurize(scene, c, self.cfg_model)  # one prediction per state, for all G
@@ -375,10 +378,12 @@ class ForwardSimulator:
             if op.uses_predictor:
                 age = f - pred_start
                 live = covered & (age < Tp)[..., None]
-                idx = age.clamp(max=Tp - 1).view(B, G, 1, 1, 1)
-                pts = torch.take_along_dim(pred, idx, dim=3).squeeze(3)  # [B, G | 1, K, 6]
+                # gather with expanded indices (take_along_dim broadcasts by copying: 2x slower here)
+                K = pred.shape[2]
+                idx = age.clamp(max=Tp - 1).view(B, G, 1, 1, 1).expand(B, G, K, 1, 6)
+                pts = pred.expand(B, G, K, Tp, 6).gather(3, idx).squeeze(3)  # [B, G, K, 6]
                 pts = to_world(pts, pred_origin[..., :2], pred_origin[..., 2])
-                pts = torch.take_along_dim(pts, pred_slot.unsqueeze(-1), dim=2)  # [B, G, N, 6]
+                pts = pts.gather(2, pred_slot.unsqueeze(-1).expand(B, G, N, 6))  # [B, G, N, 6]
                 moved = follow_points(cur, pts, dt)
                 nxt = torch.where(live[..., None], moved, nxt)
                 held_acc = torch.where(live, moved[..., AF.ACC], held_acc)
@@ -430,6 +435,15 @@ class ForwardSimulator:
         )
 
     # --- pieces ---------------------------------------------------------------------------------------
+
+    def _follow(self, feats: TensorDict, out: TensorDict, elapsed: int) -> TensorDict:
+        """The centre paradigm's choice among one block of re-planned rows: ``feats [A]`` (with each
+        row's ``reference [A, Tc, 6]`` and ``reference_index [A]``), the planner's ``out [A]`` ->
+        ``plan [A, T, 6]`` (the chosen candidate, world frame) and its index ``pick [A]``."""
+        cand, logits, cvalid = world_candidates(feats, out)
+        pick = self.center.select(logits, cvalid, cand, feats["reference"], feats["reference_index"], elapsed)
+        return TensorDict(plan=cand[torch.arange(len(pick), device=pick.device), pick], pick=pick,
+                          batch_size=feats.batch_size)
 
     def _predict(self, feats: TensorDict, n_agents: int, stats: dict):
         """Predictor on featurized rows ``[A]``: the neighbours' points ``[A, K, Tp, 6]`` in the centre's
