@@ -46,7 +46,9 @@ from forsim.sim import agent_state, state_to_points
 
 log = logging.getLogger(__name__)
 
-PRETRAIN_VERSION = 9  # 9: the predictor's own sizes, stacked-history agent encoder; 8: residuals on anchors fitted for minADE (0.4 m/s^2 apart), assigned by anchor
+# 9: the predictor's own sizes, stacked-history agent encoder; 8: residuals on anchors fitted for minADE
+# (0.4 m/s^2 apart), assigned by anchor
+PRETRAIN_VERSION = 9
 # The model keys a checkpoint must agree on to be loaded into a model built from cfg.model.
 MODEL_KEYS = ("d_model", "n_heads", "encoder_layers", "decoder_layers", "n_ref", "n_lon", "horizon",
               "n_neighbors", "n_lanes", "lane_points", "lane_spacing", "ref_points", "ref_spacing", "lateral_tau",

@@ -392,7 +392,7 @@ class TrajectoryHead(nn.Module):
         raw = self.net(x).unflatten(-1, (self.horizon, 6))
         traj = torch.addcmul(base, raw, self.out_scale)
         heading = traj[..., 2:4]
-        unit = heading / torch.hypot(heading[..., :1], heading[..., 1:]).clamp_min(1e-6)  # hypot: 1.5x vector_norm on pairs
+        unit = heading / torch.hypot(heading[..., :1], heading[..., 1:]).clamp_min(1e-6)  # 1.5x vector_norm's speed
         if torch.is_grad_enabled() and traj.requires_grad:  # autograd keeps `heading` for the norm's backward
             return torch.cat([traj[..., :2], unit, traj[..., 4:]], dim=-1)
         heading.copy_(unit)  # inference (the forward simulation): in place, no second copy of every point

@@ -1,10 +1,11 @@
 """Agent predictor: horizon-T trajectories of the K neighbours of a centre agent, one call for all.
 
 Same featurized input as the planner (:func:`forsim.features.featurize`) and the same encoder design
-(its own weights and sizes: ``model.predictor`` in the config). Each neighbour's encoded token goes through an MLP that predicts its trajectory in
-the neighbour's own current frame (a residual on constant-velocity motion), which is then moved to
-the centre agent's frame. Output TensorDict (batch ``[...]``): ``trajectories [..., K, T, 6]``
-(``[x, y, cos, sin, vx, vy]``, centre-agent frame, 0 for missing neighbours) and ``valid [..., K]``.
+(its own weights and sizes: ``model.predictor`` in the config). Each neighbour's encoded token goes
+through an MLP that predicts its trajectory in the neighbour's own current frame (a residual on
+constant-velocity motion), which is then moved to the centre agent's frame. Output TensorDict (batch
+``[...]``): ``trajectories [..., K, T, 6]`` (``[x, y, cos, sin, vx, vy]``, centre-agent frame, 0 for
+missing neighbours) and ``valid [..., K]``.
 """
 
 from __future__ import annotations
