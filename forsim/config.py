@@ -49,8 +49,9 @@ def validate(cfg: DictConfig) -> None:
     for key in ("env.n_cbv", "env.scene.max_agents", "env.scene.history", "env.scene.max_lanes",
                 "model.d_model", "model.n_heads", "model.encoder_layers", "model.decoder_layers",
                 "model.n_ref", "model.n_lon", "model.horizon", "model.n_neighbors", "model.n_lanes",
-                "model.lane_points", "model.ref_points", "model.history_frames",
+                "model.lane_points", "model.ref_points", "model.history_frames", "model.ffn_ratio",
                 "model.predictor.d_model", "model.predictor.n_heads", "model.predictor.encoder_layers",
+                "model.predictor.ffn_ratio",
                 "budget.demos.episodes", "budget.pretrain.epochs", "budget.pretrain.batch_size",
                 "budget.finetune.iterations", "budget.finetune.steps_per_iteration",
                 "budget.finetune.epochs", "budget.finetune.batch_size", "budget.eval.episodes"):

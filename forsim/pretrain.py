@@ -52,7 +52,7 @@ PRETRAIN_VERSION = 9
 # The model keys a checkpoint must agree on to be loaded into a model built from cfg.model.
 MODEL_KEYS = ("d_model", "n_heads", "encoder_layers", "decoder_layers", "n_ref", "n_lon", "horizon",
               "n_neighbors", "n_lanes", "lane_points", "lane_spacing", "ref_points", "ref_spacing", "lateral_tau",
-              "predictor", "history_frames")
+              "predictor", "history_frames", "ffn_ratio")
 
 
 class CheckpointMismatchError(ValueError):

@@ -226,13 +226,14 @@ class Attention(nn.Module):
 
 
 class EncoderLayer(nn.Module):
-    """Pre-norm Transformer encoder layer: ``[B, L, D]``, key mask ``[B, L]`` -> ``[B, L, D]``."""
+    """Pre-norm Transformer encoder layer (FFN hidden width ``ffn_ratio * D``): ``[B, L, D]``, key mask
+    ``[B, L]`` -> ``[B, L, D]``."""
 
-    def __init__(self, d_model: int, n_heads: int, dropout: float = 0.0):
+    def __init__(self, d_model: int, n_heads: int, dropout: float = 0.0, ffn_ratio: int = 4):
         super().__init__()
         self.norm1, self.norm2 = nn.LayerNorm(d_model), nn.LayerNorm(d_model)
         self.attn = Attention(d_model, n_heads, dropout)
-        self.ffn = mlp(d_model, 4 * d_model, d_model)
+        self.ffn = mlp(d_model, ffn_ratio * d_model, d_model)
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -247,12 +248,13 @@ class SceneEncoder(nn.Module):
     Returns ``tokens [B, 1 + K + M, D]`` (centre first, then neighbours, then lanes) and their mask
     ``[B, 1 + K + M]``; the centre token is always valid, so no attention row is empty."""
 
-    def __init__(self, d_model: int, n_heads: int, n_layers: int, dropout: float = 0.0, history_frames: int = 10):
+    def __init__(self, d_model: int, n_heads: int, n_layers: int, dropout: float = 0.0, history_frames: int = 10,
+                 ffn_ratio: int = 4):
         super().__init__()
         self.agent = AgentEncoder(d_model, history_frames)
         self.lane = PolylineEncoder(d_model)
         self.type_emb = nn.Parameter(torch.randn(3, d_model) * 0.02)  # centre, neighbour, lane
-        self.layers = nn.ModuleList(EncoderLayer(d_model, n_heads, dropout) for _ in range(n_layers))
+        self.layers = nn.ModuleList(EncoderLayer(d_model, n_heads, dropout, ffn_ratio) for _ in range(n_layers))
         self.norm = nn.LayerNorm(d_model)
 
     def forward(self, f: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -274,13 +276,13 @@ class DecoderLayer(nn.Module):
     """Pluto decoder layer on queries ``[B, R, Nl, D]``: self-attention across reference lines
     (per mode), across modes (per reference line), cross-attention to the scene tokens, FFN."""
 
-    def __init__(self, d_model: int, n_heads: int, dropout: float = 0.0):
+    def __init__(self, d_model: int, n_heads: int, dropout: float = 0.0, ffn_ratio: int = 4):
         super().__init__()
         self.norms = nn.ModuleList(nn.LayerNorm(d_model) for _ in range(4))
         self.ref_attn = Attention(d_model, n_heads, dropout)
         self.mode_attn = Attention(d_model, n_heads, dropout)
         self.cross_attn = Attention(d_model, n_heads, dropout, cross=True)
-        self.ffn = mlp(d_model, 4 * d_model, d_model)
+        self.ffn = mlp(d_model, ffn_ratio * d_model, d_model)
         self.drop = nn.Dropout(dropout)
 
     def forward(self, q: torch.Tensor, ref_mask: torch.Tensor, tokens: torch.Tensor,
@@ -407,22 +409,25 @@ def default_lon_accel(n_lon: int) -> torch.Tensor:
 class Planner(nn.Module):
     """Pluto-style planner (see the module docstring for inputs and outputs). Sizes as in
     ``conf/model/*.yaml`` (``history_frames``: the newest frames of each agent's history the encoder
-    reads); ``dt`` [s] between trajectory points, ``ref_spacing`` [m] between
-    reference-line points and ``lateral_tau`` [s] shape the anchors (:func:`anchor_trajectories`)."""
+    reads; ``ffn_ratio``: the Transformer layers' FFN width over D); ``dt`` [s] between trajectory
+    points, ``ref_spacing`` [m] between reference-line points and ``lateral_tau`` [s] shape the anchors
+    (:func:`anchor_trajectories`)."""
 
     def __init__(self, d_model: int = 64, n_heads: int = 4, encoder_layers: int = 2, decoder_layers: int = 2,
                  n_ref: int = 3, n_lon: int = 4, horizon: int = 40, dt: float = 0.1, dropout: float = 0.0,
-                 ref_spacing: float = 5.0, lateral_tau: float = 0.8, history_frames: int = 10):
+                 ref_spacing: float = 5.0, lateral_tau: float = 0.8, history_frames: int = 10,
+                 ffn_ratio: int = 4):
         super().__init__()
         self.d_model, self.n_ref, self.n_lon, self.horizon = d_model, n_ref, n_lon, horizon
         self.dt, self.ref_spacing, self.lateral_tau = dt, ref_spacing, lateral_tau
         # Each longitudinal mode's anchor acceleration [m/s^2]; pre-training fits them to the logs
         # (``forsim.pretrain.fit_lon_accel``) and they travel with the weights.
         self.register_buffer("lon_accel", default_lon_accel(n_lon))
-        self.encoder = SceneEncoder(d_model, n_heads, encoder_layers, dropout, history_frames)
+        self.encoder = SceneEncoder(d_model, n_heads, encoder_layers, dropout, history_frames, ffn_ratio)
         self.ref_encoder = PolylineEncoder(d_model)
         self.lon_queries = nn.Parameter(torch.randn(n_lon, d_model) / math.sqrt(d_model))
-        self.decoder = nn.ModuleList(DecoderLayer(d_model, n_heads, dropout) for _ in range(decoder_layers))
+        self.decoder = nn.ModuleList(DecoderLayer(d_model, n_heads, dropout, ffn_ratio)
+                                     for _ in range(decoder_layers))
         self.norm = nn.LayerNorm(d_model)
         self.trajectory_head = TrajectoryHead(d_model, horizon)
         self.score_head = ScoreHead(d_model)
@@ -433,7 +438,7 @@ class Planner(nn.Module):
                    decoder_layers=cfg_model.decoder_layers, n_ref=cfg_model.n_ref, n_lon=cfg_model.n_lon,
                    horizon=cfg_model.horizon, dt=dt, dropout=cfg_model.get("dropout", 0.0),
                    ref_spacing=cfg_model.ref_spacing, lateral_tau=cfg_model.get("lateral_tau", 0.8),
-                   history_frames=cfg_model.history_frames)
+                   history_frames=cfg_model.history_frames, ffn_ratio=cfg_model.ffn_ratio)
 
     def forward(self, features: TensorDict, reduce=None) -> TensorDict:
         """The outputs for ``features``; ``reduce``, optional, maps each block's ``(features, outputs)``

@@ -23,10 +23,10 @@ __all__ = ["Predictor", "predictor_loss"]
 
 class Predictor(nn.Module):
     def __init__(self, d_model: int = 64, n_heads: int = 4, encoder_layers: int = 2, horizon: int = 40,
-                 dt: float = 0.1, dropout: float = 0.0, history_frames: int = 10):
+                 dt: float = 0.1, dropout: float = 0.0, history_frames: int = 10, ffn_ratio: int = 4):
         super().__init__()
         self.d_model, self.horizon, self.dt = d_model, horizon, dt
-        self.encoder = SceneEncoder(d_model, n_heads, encoder_layers, dropout, history_frames)
+        self.encoder = SceneEncoder(d_model, n_heads, encoder_layers, dropout, history_frames, ffn_ratio)
         self.head = TrajectoryHead(d_model, horizon)
 
     @classmethod
@@ -34,7 +34,7 @@ class Predictor(nn.Module):
         sizes = cfg_model.predictor
         return cls(d_model=sizes.d_model, n_heads=sizes.n_heads, encoder_layers=sizes.encoder_layers,
                    horizon=cfg_model.horizon, dt=dt, dropout=cfg_model.get("dropout", 0.0),
-                   history_frames=cfg_model.history_frames)
+                   history_frames=cfg_model.history_frames, ffn_ratio=sizes.ffn_ratio)
 
     def forward(self, features: TensorDict) -> TensorDict:
         return blocked_forward(self._forward, features, self.d_model)
