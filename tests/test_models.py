@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 import forsim.models.planner as planner_module
 from forsim.features import featurize
@@ -95,6 +96,67 @@ def test_blocked_forward_matches_unblocked(cfg, monkeypatch):
         torch.testing.assert_close(p.grad, grads[k], msg=k)
 
 
+def test_reduce_sees_each_block_and_its_features(cfg, monkeypatch):
+    """``planner(f, reduce=fn)`` keeps ``fn(block features, block outputs)`` for every block: the same
+    as ``fn`` on the whole batch (the forward simulation selects candidates that way)."""
+    torch.manual_seed(0)
+    planner = varied_heads(Planner.from_cfg(cfg)).eval()
+    f = features(cfg)
+    f["tag"] = torch.arange(3.0)
+
+    def best(part, out):
+        pick = out["logits"].flatten(-2).argmax(-1)
+        traj = out["trajectories"].flatten(-4, -3)[torch.arange(len(pick)), pick]
+        return TensorDict(traj=traj, tag=part["tag"], batch_size=part.batch_size)
+
+    with torch.no_grad():
+        whole = best(f, planner(f))
+        monkeypatch.setattr(planner_module, "BLOCK_ELEMENTS", 1)  # one scene per block
+        blocked = planner(f, reduce=best)
+    assert blocked.batch_size == torch.Size([3])
+    torch.testing.assert_close(blocked["traj"], whole["traj"])
+    torch.testing.assert_close(blocked["tag"], f["tag"])
+
+
+def test_axial_attention_equals_attention_along_that_axis():
+    torch.manual_seed(0)
+    attn = planner_module.Attention(16, 4).eval()
+    x = torch.randn(5, 3, 4, 16)
+    mask = torch.rand(5, 3) > 0.4
+    mask[:, 0] = True
+    with torch.no_grad():
+        # Along the 3 references (keys masked), per mode: as [B * 4, 3, D] sequences.
+        seq = x.transpose(1, 2).reshape(20, 3, 16)
+        ref = attn(seq, key_mask=mask.repeat_interleave(4, dim=0)).view(5, 4, 3, 16).transpose(1, 2)
+        torch.testing.assert_close(attn.axial(x, 1, mask[:, None, :, None, None]), ref)
+        # Along the 4 modes, per reference.
+        torch.testing.assert_close(attn.axial(x, 2), attn(x.reshape(15, 4, 16)).view(5, 3, 4, 16))
+
+
+def test_agent_encoder_reads_the_newest_frames_and_pads_a_short_history():
+    torch.manual_seed(0)
+    enc = planner_module.AgentEncoder(16, frames=4).eval()
+    x = torch.randn(2, 3, 6, planner_module.AGENT_FEATURES)
+    valid = torch.ones(2, 3, 6, dtype=torch.bool)
+    with torch.no_grad():
+        # Frames older than the newest 4 change nothing.
+        older = x.clone()
+        older[:, :, :2] = 99.0
+        torch.testing.assert_close(enc(older, valid), enc(x, valid))
+        # A 2-frame history reads as 4 frames whose 2 oldest are missing.
+        missing = valid[:, :, -4:].clone()
+        missing[:, :, :2] = False
+        torch.testing.assert_close(enc(x[:, :, -2:], valid[:, :, -2:]), enc(x[:, :, -4:], missing))
+        # Time order matters (the frames are stacked, not pooled).
+        assert not torch.allclose(enc(x.flip(2), valid), enc(x, valid))
+
+
+def test_predictor_has_its_own_sizes(cfg):
+    predictor = Predictor.from_cfg(cfg)
+    assert predictor.d_model == cfg.predictor.d_model != cfg.d_model
+    assert len(predictor.encoder.layers) == cfg.predictor.encoder_layers
+
+
 def _straight_refs(offsets, points=40, spacing=5.0):
     """Straight reference lines along +x at lateral ``offsets`` [m] (agent frame), from x = 0."""
     xs = torch.arange(points) * spacing
@@ -123,8 +185,9 @@ def test_anchor_trajectories_follow_the_reference_line_at_each_acceleration():
     torch.testing.assert_close(out[0, 1, 1, :, 1], 3.5 * (1 - torch.exp(-t / tau)))
     assert (out[0, 1, 1, :, 3] > 0).all()  # heading to the left while it moves over
     torch.testing.assert_close(out[0, 1, 1, :, 2:4].norm(dim=-1), torch.ones(T))
-    # The missing line gets constant velocity.
-    torch.testing.assert_close(out[0, 2, 1], cv)
+    # The missing line gets constant velocity (every mode), along the agent's own heading.
+    for k in range(3):
+        torch.testing.assert_close(out[0, 2, k], cv)
     # A line whose first points are missing (a lane starting ahead) is extended straight back to them.
     late = pv.clone()
     late[0, 1, :3] = False
