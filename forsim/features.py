@@ -78,28 +78,24 @@ LANE_ATTRS = 2
 MAX_SUCCESSORS = 2  # reference lines continue over at most this many successor lanes
 
 
-def _as_complex(traj: torch.Tensor) -> torch.Tensor:
-    """Points ``[..., T, 6]`` as three complex numbers ``[..., T, 3]``: position, heading, velocity."""
-    return torch.view_as_complex(traj.contiguous().unflatten(-1, (3, 2)))
-
-
-# Both transforms rotate the three 2-D vectors of a point as one complex multiply (a single pass over
-# the points, ~6x faster than rotating x/y slices and stacking them: the forward simulation moves
-# every branch's candidates and predictions to the world frame at every re-plan).
+# Both transforms rotate the three 2-D vectors of a point (position, heading, velocity) as one complex
+# multiply (``_to_frame``: a single pass over the points, ~6x faster than rotating x/y slices and
+# stacking them; the forward simulation moves every branch's candidates and predictions at every re-plan).
 
 
 def to_agent(traj: torch.Tensor, origin_xy: torch.Tensor, origin_yaw: torch.Tensor) -> torch.Tensor:
     """World-frame trajectory points ``[..., T, 6]`` (x, y, cos, sin, vx, vy) -> the frame at pose
     ``origin_xy [..., 2]``, ``origin_yaw [...]`` (the leading dims of ``traj`` without T)."""
-    z = _as_complex(traj).clone()
-    z[..., 0] -= torch.complex(origin_xy[..., 0], origin_xy[..., 1])[..., None]
-    return torch.view_as_real(z * torch.polar(torch.ones_like(origin_yaw), -origin_yaw)[..., None, None]).flatten(-2)
+    rel = traj.clone()
+    rel[..., :2] -= origin_xy[..., None, :]
+    rot = torch.polar(torch.ones_like(origin_yaw), -origin_yaw)[..., None, None]
+    return _to_frame(rel.unflatten(-1, (3, 2)), rot).flatten(-2)
 
 
 def to_world(traj: torch.Tensor, origin_xy: torch.Tensor, origin_yaw: torch.Tensor) -> torch.Tensor:
     """Inverse of :func:`to_agent`: agent-frame points ``[..., T, 6]`` -> world frame."""
     rot = torch.polar(torch.ones_like(origin_yaw), origin_yaw)[..., None, None]
-    out = torch.view_as_real(_as_complex(traj) * rot).flatten(-2)
+    out = _to_frame(traj.unflatten(-1, (3, 2)), rot).flatten(-2)
     out[..., :2] += origin_xy[..., None, :]
     return out
 
