@@ -76,6 +76,9 @@ def _mask_relu_max(h: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tens
 # most this many elements (4 MiB of fp32): the same result, bounded peak memory for the thousands of
 # virtual branches, and working sets that stay in cache and in the allocator's reusable memory
 # instead of fresh pages for every layer (large batches otherwise run ~20% slower per scene).
+# blocked_forward counts the neighbours' history frames as points too, although the stacked-history
+# agent encoder keeps no D-wide activation per frame: a conservative bound (blocks of ~100 planner
+# rows), measured as fast as blocks twice that size.
 BLOCK_ELEMENTS = 1 << 20
 
 
