@@ -198,6 +198,10 @@ def validate(cfg: DictConfig) -> None:
             if isinstance(value, int | float) and value > 0 and not _multiple_of(value, dt):
                 problems.append(f"{key}={value} is not a multiple of env.dt={dt} (use e.g. {key}={5 * dt:g})")
 
+    if get("env.mix") is not None:
+        from forsim.envs.mix import mix_problems
+
+        problems += mix_problems(cfg.env)
     radius, release = get("env.cbv_radius"), get("env.cbv_release_radius")
     if isinstance(radius, int | float) and isinstance(release, int | float) and release < radius:
         problems.append(f"env.cbv_release_radius={release} is below env.cbv_radius={radius}: "

@@ -41,14 +41,15 @@ from tqdm.auto import tqdm
 
 from forsim.cache import CorruptCacheError, cached, config_hash
 from forsim.config import to_plain
+from forsim.envs.mix import make_world, scene_shape
 from forsim.envs.world import World
-from forsim.scene import MAX_BRANCHES, N_AGENT_FEATURES, Scene
+from forsim.scene import MAX_BRANCHES, N_AGENT_FEATURES, ROUTE_LANES, Scene
 
 log = logging.getLogger(__name__)
 
 # Bump when the logs' content or layout changes: old cache files then fail to load. 2: Scene.lane_branches;
-# 3: no U-turn successors at the intersection's outer nodes.
-DEMOS_VERSION = 3
+# 3: no U-turn successors at the intersection's outer nodes; 4: Scene.agent_route, the road draws per scenario.
+DEMOS_VERSION = 4
 SEED_STRIDE = 1_000_000  # seeds of one cfg.seed: [seed * STRIDE, (seed + 1) * STRIDE)
 # Within that range: training seeds (driving logs, then collection) from 0, the probe set's from
 # PROBE_OFFSET, evaluation's from EVAL_OFFSET.
@@ -120,7 +121,7 @@ def build_demos(
 ) -> TensorDict:
     """Driving logs of one episode per seed (see the module docstring); ``[S]`` TensorDict. ``domain``:
     ``cfg.demos`` (None: the world's own drivers and road)."""
-    world = World(env_cfg, duration=duration, domain=domain)
+    world = make_world(env_cfg, duration=duration, domain=domain)
     parts = []
     for episode, seed in enumerate(tqdm(seeds, desc="driving logs", unit="episode", disable=not progress)):
         scenes, step_frames, states = _episode(world, int(seed), duration, horizon)
@@ -188,16 +189,13 @@ def load_demos(path: Path, key: dict) -> TensorDict:
     fields = payload["scene"]
     if set(fields) != set(_scene_fields()):
         raise CorruptCacheError(f"{path}: scene fields {sorted(fields)} differ from Scene's")
-    env = key["env"]
-    scene_cfg = env["scene"]
     S = int(payload["episode"].shape[0])
-    N, H, L = scene_cfg["max_agents"], scene_cfg["history"], scene_cfg["max_lanes"]
-    P = round((scene_cfg["crop_back"] + scene_cfg["crop_ahead"]) / scene_cfg["lane_spacing"]) + 1
+    N, H, L, P = scene_shape(key["env"])
     T, F = key["horizon"], N_AGENT_FEATURES
     expected = {
         "agents": (S, N, H, F), "agent_valid": (S, N, H), "role": (S, N), "cbv_slot": (S, N),
         "agent_id": (S, N), "lanes": (S, L, P, 2), "lane_point_valid": (S, L, P), "time": (S,),
-        "lane_branches": (S, L, MAX_BRANCHES),
+        "lane_branches": (S, L, MAX_BRANCHES), "agent_route": (S, N, ROUTE_LANES),
         **{name: (S, L) for name in ("lane_valid", "lane_width", "lane_speed_limit", "lane_left",
                                      "lane_right", "lane_successor", "lane_s0", "lane_length")},
     }

@@ -10,8 +10,11 @@ each episode alone and their per-episode parts (``forsim.metrics.episode_metrics
 rate, route progress, ..., the mean reward R) in ``metrics.csv``: one row, one column per metric plus the
 run's experiment, algo, rollout, others, demos, env, budget and seed.
 
-Per-tick log columns: ``episode, seed, tick, time, agent_id, role (av | cbv | background), cbv_slot,
-x, y, yaw, speed, acc, steer, length, width, on_road, crashed, reward``. ``on_road`` uses highway-env's
+Per-tick log columns: ``episode, seed, scenario, tick, time, agent_id, role (av | cbv | background),
+cbv_slot, x, y, yaw, speed, acc, steer, length, width, on_road, crashed, reward``. ``scenario`` names the
+episode's scenario (``env=mix`` draws one per episode seed, ``forsim.envs.mix``; otherwise always the env's).
+Under ``env=mix`` the run folder also gets ``scenario_metrics.csv``: the metrics of each scenario's
+episodes alone, one row per scenario (``scenario`` and the identity columns beside them). ``on_road`` uses highway-env's
 semantics on the Scene's lanes; ``crashed`` is highway-env's flag at the end of the decision step
 the tick belongs to (a vehicle, once crashed, stays crashed). ``reward``: the run's reward model
 (``cfg.reward``, the reward the forward simulation optimises; the env's per-slot
@@ -38,6 +41,7 @@ from tqdm.auto import tqdm
 from forsim.cache import atomic_write
 from forsim.demos import episode_seeds
 from forsim.envs.highway import GROUP, make_env
+from forsim.envs.mix import is_mix
 from forsim.metrics import compute_metrics, episode_metrics, run_identity
 from forsim.policy import TrafficPolicy, scene_of
 from forsim.scene import ROLE_AV, ROLE_CBV, ROLE_PAD, AgentFeature
@@ -48,7 +52,7 @@ ROLE_NAMES = {ROLE_AV: "av", ROLE_CBV: "cbv"}
 COLUMNS = ["x", "y", "yaw", "speed", "length", "width", "acc", "steer"]
 
 
-def _new_frames(td: TensorDictBase, frames: int, episode: int, seed: int, tick0: int, dt: float,
+def _new_frames(td: TensorDictBase, frames: int, episode: int, seed: int, scenario: str, tick0: int, dt: float,
                 crashed_ids: set[int]) -> pd.DataFrame:
     """Rows of the ``frames`` newest history frames of the observed Scene (all valid agents)."""
     scene = scene_of(td)
@@ -64,11 +68,12 @@ def _new_frames(td: TensorDictBase, frames: int, episode: int, seed: int, tick0:
     tick = tick0 + f_idx.numpy()
     out.insert(0, "episode", episode)
     out.insert(1, "seed", seed)
-    out.insert(2, "tick", tick)
-    out.insert(3, "time", np.round(tick * dt, 6))
-    out.insert(4, "agent_id", ids)
-    out.insert(5, "role", [ROLE_NAMES.get(int(r), "background") for r in roles])
-    out.insert(6, "cbv_slot", scene.cbv_slot[n_idx].numpy())
+    out.insert(2, "scenario", scenario)
+    out.insert(3, "tick", tick)
+    out.insert(4, "time", np.round(tick * dt, 6))
+    out.insert(5, "agent_id", ids)
+    out.insert(6, "role", [ROLE_NAMES.get(int(r), "background") for r in roles])
+    out.insert(7, "cbv_slot", scene.cbv_slot[n_idx].numpy())
     out["on_road"] = on_road[n_idx, f_idx].numpy()
     out["crashed"] = np.isin(ids, list(crashed_ids))
     return out
@@ -105,7 +110,7 @@ def run_episodes(env, policy: TrafficPolicy, seeds: list[int], progress: bool = 
             obs = td["next"]
             ids = env.world.ids()
             crashed |= set(ids[env.world.crashed()].tolist())
-            rows = _new_frames(obs, frames, episode, int(env.episode_seed), tick + 1, dt, crashed)
+            rows = _new_frames(obs, frames, episode, int(env.episode_seed), env.world.scenario, tick + 1, dt, crashed)
             rows["reward"] = _step_rewards(rows, td, tick + frames)
             parts.append(rows)
             tick += frames
@@ -125,6 +130,8 @@ def evaluate_stage(cfg: Any, planner, run_dir: Path) -> dict:
     log_df = run_episodes(env, policy, seeds)
     atomic_write(run_dir / "eval_log.csv.gz", lambda p: log_df.to_csv(p, index=False, compression="gzip"))
     write_episode_metrics(run_dir, log_df, cfg)
+    if is_mix(cfg.env):
+        write_scenario_metrics(run_dir, log_df, cfg)
     # Written last: its presence marks the run folder as complete (a rerun of a sweep skips it).
     metrics = write_metrics(run_dir, log_df, cfg)
     log.info("evaluation over %d episodes: %s", len(seeds), ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()))
@@ -146,4 +153,15 @@ def write_episode_metrics(run_dir: Path, log_df: pd.DataFrame, cfg: Any) -> pd.D
     ``log_df`` with ``cfg.metrics`` (one row per evaluation episode). Returns the frame."""
     frame = episode_metrics(log_df, cfg.metrics)
     atomic_write(Path(run_dir) / "episode_metrics.csv", lambda p: frame.to_csv(p, index=False))
+    return frame
+
+
+def write_scenario_metrics(run_dir: Path, log_df: pd.DataFrame, cfg: Any) -> pd.DataFrame:
+    """Write ``<run_dir>/scenario_metrics.csv`` atomically: per scenario of ``log_df`` (in order of first
+    appearance), ``scenario``, the metrics of its episodes alone (``compute_metrics`` with ``cfg.metrics``)
+    and the identity columns (``env`` stays the mix's). Returns the frame."""
+    rows = [{"scenario": name, **compute_metrics(part, cfg.metrics), **run_identity(cfg)}
+            for name, part in log_df.groupby("scenario", sort=False)]
+    frame = pd.DataFrame(rows)
+    atomic_write(Path(run_dir) / "scenario_metrics.csv", lambda p: frame.to_csv(p, index=False))
     return frame

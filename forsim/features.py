@@ -25,6 +25,8 @@ entry is 0 and has a False mask beside it:
   neighbour is missing and the current lane branches at its end (``Scene.lane_branches``: a junction's
   other turns, a roundabout's exit), that slot is the current lane continued on a branch instead
   (``ref_index`` then names the current lane), so the planner's lateral candidates are the turns.
+  Where the centre's route (``Scene.agent_route``) takes a branch at its current lane's end, the current
+  line (ref 0) follows the route, and the side slots may take the successor and the other branch.
 - ``center [S]``, ``origin [S, 3]``: the centre's index and its world pose (x, y, yaw), for
   :func:`to_world`.
 """
@@ -235,6 +237,25 @@ def _masked(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 BLOCK_ELEMENTS = 1 << 18
 
 
+def _route_next(route, current, succ, b0, b1) -> torch.Tensor:
+    """``[B, 1]`` the lane the centre's route takes at the end of its current lane, where that is a branch
+    (``b0`` / ``b1``); -1 where it has no route there, stays on the successor ``succ``, or the lane after
+    ``current`` on the route is none of its ways on. ``route [B, ROUTE_LANES]`` or None; others ``[B, 1]``."""
+    if route is None:
+        return torch.full_like(current, -1)
+    after = torch.where((route[:, :-1] == current) & (current >= 0), route[:, 1:], -1).amax(-1, keepdim=True)
+    return torch.where((after >= 0) & (after != succ) & ((after == b0) | (after == b1)), after, -1)
+
+
+def _alternatives(on_route, succ, b0, b1) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ways on a side slot may take (``[B, 1]`` each, valid ones first): the branches ``b0``, ``b1``, or,
+    where the route takes one of them (``on_route``), the successor and the other branch."""
+    takes = on_route >= 0
+    a0 = torch.where(takes, succ, b0)
+    a1 = torch.where(takes, torch.where(b0 == on_route, b1, b0), b1)
+    return torch.where(a0 >= 0, a0, a1), torch.where(a0 >= 0, a1, -1)
+
+
 def featurize(scene: Scene, center: torch.Tensor, cfg_model) -> TensorDict:
     """Featurize (scene, centre agent) pairs; see the module docstring for shapes and broadcasting.
 
@@ -255,6 +276,10 @@ def featurize(scene: Scene, center: torch.Tensor, cfg_model) -> TensorDict:
         x = x.reshape((1,) * (len(S) - (x.dim() - tail)) + x.shape)
         return x.expand(*S[:k], *x.shape[k:]).reshape(Bo, *x.shape[len(S):])
 
+    route = None
+    if scene.agent_route is not None:  # the centre's route lanes [B, R]
+        R_route = scene.agent_route.shape[-1]
+        route = scene.agent_route.expand(*S, N, R_route).reshape(-1, N, R_route)[torch.arange(B), center]
     maps = [map_field(scene.lanes, 3), map_field(scene.lane_point_valid, 2)] + [
         map_field(x, 1) for x in (scene.lane_valid, scene.lane_s0, scene.lane_length, scene.lane_left,
                                   scene.lane_right, scene.lane_successor)] + [map_field(scene.lane_branches, 2)] + [
@@ -269,14 +294,16 @@ def featurize(scene: Scene, center: torch.Tensor, cfg_model) -> TensorDict:
     if B == 0:  # an empty batch: featurize one blank row for the output layout, keep none of it
         blank = [torch.zeros((1, *x.shape[1:]), dtype=x.dtype, device=x.device) for x in (agents, agent_valid, *maps)]
         return _featurize_rows(blank[0], blank[1], center.new_zeros(1), blank[2:], cfg_model)[:0].reshape(S)
-    parts = [_featurize_rows(agents[r0:r1], agent_valid[r0:r1], center[r0:r1], [x[m0:m1] for x in maps], cfg_model)
+    parts = [_featurize_rows(agents[r0:r1], agent_valid[r0:r1], center[r0:r1], [x[m0:m1] for x in maps], cfg_model,
+                             None if route is None else route[r0:r1])
              for m0, m1, r0, r1 in blocks]
     return (parts[0] if len(parts) == 1 else torch.cat(parts)).reshape(S)
 
 
-def _featurize_rows(agents, agent_valid, center, maps, cfg_model) -> TensorDict:
-    """featurize on flat rows: ``agents [B, N, H, F]``, ``agent_valid [B, N, H]``, ``center [B]`` and
-    the map fields ``[Bo, L, ...]`` of their Bo maps (rows grouped by map, B / Bo rows each)."""
+def _featurize_rows(agents, agent_valid, center, maps, cfg_model, route=None) -> TensorDict:
+    """featurize on flat rows: ``agents [B, N, H, F]``, ``agent_valid [B, N, H]``, ``center [B]``, the map
+    fields ``[Bo, L, ...]`` of their Bo maps (rows grouped by map, B / Bo rows each) and the centres'
+    route lanes ``route [B, ROUTE_LANES]`` (or None)."""
     lanes, lane_point_valid, lane_valid, lane_s0, lane_length, lane_left, lane_right, lane_succ, branches = maps[:9]
     lane_attr = torch.stack(maps[9:], dim=-1)  # width, speed limit
     (B, N, H, _), (Bo, L) = agents.shape, lane_valid.shape
@@ -332,9 +359,14 @@ def _featurize_rows(agents, agent_valid, center, maps, cfg_model) -> TensorDict:
     cur_c = current.clamp_min(0)
     side = [torch.where(current >= 0, _mget(x, cur_c), -1) for x in (lane_left, lane_right)]
     b0, b1 = (torch.where(current >= 0, _mget(branches[..., k], cur_c), -1) for k in range(2))
+    # The centre's route picks the current line's way on at the lane's end: ref 0 takes it, and the
+    # ways it does not take (the successor among them) are the alternatives the side slots may take.
+    succ_c = torch.where(current >= 0, _mget(lane_succ, cur_c), -1)
+    on_route = _route_next(route, current, succ_c, b0, b1)
+    b0, b1 = _alternatives(on_route, succ_c, b0, b1)
     left_branch = (side[0] < 0) & (b0 >= 0)
     right_branch = (side[1] < 0) & torch.where(left_branch, b1, b0).ge(0)
-    first_hop = torch.cat([torch.full_like(current, -1), torch.where(left_branch, b0, -1),
+    first_hop = torch.cat([on_route, torch.where(left_branch, b0, -1),
                            torch.where(right_branch, torch.where(left_branch, b1, b0), -1)], dim=-1)
     side = [torch.where(left_branch, current, side[0]), torch.where(right_branch, current, side[1])]
     ref_index = torch.cat([current, *side], dim=-1)[:, :R]

@@ -732,9 +732,10 @@ def episode_columns() -> tuple[str, ...]:
 
 
 def episode_metrics(log_df: pd.DataFrame, cfg_metrics: Any = None) -> pd.DataFrame:
-    """One row per evaluation episode of ``log_df`` (columns ``episode_columns()``): the episode index,
-    its highway-env seed, every metric computed on that episode's ticks alone (NaN where the episode
-    does not define it, logged at debug level only) and, for the ratio metrics, their per-episode parts
+    """One row per evaluation episode of ``log_df`` (columns ``episode_columns()``, with ``scenario`` after
+    ``seed`` where the log names the scenarios): the episode index, its highway-env seed, every metric
+    computed on that episode's ticks alone (NaN where the episode does not define it, logged at debug
+    level only) and, for the ratio metrics, their per-episode parts
     (``Metric.parts``), so that a metric over any set of episodes is ``scale * sum(numerator) /
     sum(denominator)``: over all of them it is ``compute_metrics``'s value (to rounding)."""
     cfg = load_metrics_config() if cfg_metrics is None else cfg_metrics
@@ -743,6 +744,7 @@ def episode_metrics(log_df: pd.DataFrame, cfg_metrics: Any = None) -> pd.DataFra
     ctx = MetricContext(log_df, cfg)
     frame = pd.DataFrame(index=pd.Index(ctx.episodes, name="episode"))
     frame["seed"] = log_df.groupby("episode").seed.first()
+    scenario = log_df.groupby("episode").scenario.first() if "scenario" in log_df else None
     values = pd.DataFrame({e: _values(MetricContext(rows, cfg), warn=False)
                            for e, rows in log_df.groupby("episode", sort=False)}).T
     for m in REGISTRY:
@@ -751,4 +753,7 @@ def episode_metrics(log_df: pd.DataFrame, cfg_metrics: Any = None) -> pd.DataFra
             parts = m.parts(ctx)
             num, den, scale = m.part_columns
             frame[num], frame[den], frame[scale] = parts.numerator, parts.denominator, parts.scale
-    return frame.reset_index()[list(episode_columns())]
+    frame = frame.reset_index()[list(episode_columns())]
+    if scenario is not None:  # the episode's scenario (env=mix), beside its seed
+        frame.insert(2, "scenario", scenario.reindex(frame.episode).to_numpy())
+    return frame

@@ -85,8 +85,9 @@ def make_samples(logs: TensorDict, horizon: int, radius: float | None = None) ->
 
 def split_by_episode(samples: torch.Tensor, episode: torch.Tensor, val_fraction: float,
                      seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Held-out *episodes* (not samples: consecutive steps are near-duplicates)."""
-    episodes = episode.unique()
+    """Held-out *episodes* (not samples: consecutive steps are near-duplicates), of those with samples (an
+    episode may have none: its AV crashed at once, or no vehicle came near it)."""
+    episodes = episode[samples[:, 0]].unique()
     g = torch.Generator().manual_seed(seed)
     perm = episodes[torch.randperm(len(episodes), generator=g)]
     n_val = max(1, round(val_fraction * len(episodes))) if len(episodes) > 1 else 0

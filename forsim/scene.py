@@ -12,6 +12,11 @@ Shapes (``...`` = any batch dims; a single real state has none):
 - ``role``              ``[..., N]`` int64: ``ROLE_AV``, ``ROLE_CBV``, ``ROLE_BACKGROUND``, ``ROLE_PAD``.
 - ``cbv_slot``          ``[..., N]`` int64: the CBV slot an agent holds, -1 if none.
 - ``agent_id``          ``[..., N]`` int64: stable vehicle id across frames of one episode, -1 padding.
+- ``agent_route``       ``[..., N, R]`` int64 (R = ``ROUTE_LANES``) or None: the lanes each agent drives on
+  from its current one, as indices into this Scene's lanes: its lane now, then where its planned route
+  (highway-env's ``vehicle.route``; without one, ``lane_successor``'s rule) takes it at each lane's end;
+  -1 past the route's end or where a lane is not in this Scene. None: no routes known (every agent
+  then continues on ``lane_successor``).
 - ``lanes``             ``[..., L, P, 2]`` float32: lane centre polylines, resampled at fixed spacing.
 - ``lane_point_valid``  ``[..., L, P]`` bool.
 - ``lane_valid``        ``[..., L]`` bool.
@@ -91,6 +96,7 @@ ROLE_BACKGROUND = 2
 LANE_END_MARGIN = 5.0
 # Branches kept per lane end besides the successor: a four-way junction's approach has three ways on.
 MAX_BRANCHES = 2
+ROUTE_LANES = 4  # lanes of an agent's route kept in a Scene: its lane now and the next three
 _EPS = 1e-6
 
 
@@ -363,6 +369,7 @@ class Scene:
     lane_s0: torch.Tensor
     lane_length: torch.Tensor
     time: torch.Tensor
+    agent_route: torch.Tensor | None = None  # last: optional, so a Scene may be built without routes
 
     @property
     def current(self) -> torch.Tensor:

@@ -437,11 +437,19 @@ def paradigms_command(cfg, out: str | Path, state: int | None = None, agent: int
 CBV_RGB, AV_RGB = (142, 68, 173), (214, 39, 40)
 
 
+# The GIF's frame (pixels) and scale (pixels per metre) per scenario: a strip along straight roads, a square
+# around a junction (the roundabout's ring with its entries, the intersection's four approaches).
+GIF_VIEWS = {"highway": ((900, 220), 5.5), "merge": ((900, 220), 5.5), "roundabout": ((560, 560), 4.0),
+             "intersection": ((560, 560), 4.0)}
+
+
 def save_episode_gif(cfg, planner, path: str | Path, seed: int, duration: float | None = None,
-                     every: int = 1, size: tuple[int, int] = (900, 220), scaling: float = 5.5) -> Path:
+                     every: int = 1, size: tuple[int, int] | None = None, scaling: float | None = None) -> Path:
     """Render one greedy evaluation episode (AV rule-based, CBVs driven by ``planner``) on highway-env
     seed ``seed`` and write it as a GIF: every ``every``-th 10 Hz frame, AV red, CBVs purple, other
-    vehicles highway-env's colours. ``duration`` [s] defaults to ``cfg.budget.eval.duration``."""
+    vehicles highway-env's colours, the scenario named (under ``env=mix``, the one the seed draws).
+    ``duration`` [s] defaults to ``cfg.budget.eval.duration``; ``size`` (pixels) and ``scaling`` (pixels
+    per metre) to the scenario's ``GIF_VIEWS``."""
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
     from PIL import Image, ImageDraw
@@ -451,8 +459,13 @@ def save_episode_gif(cfg, planner, path: str | Path, seed: int, duration: float 
 
     duration = float(cfg.budget.eval.duration if duration is None else duration)
     env = make_env(cfg, duration=duration)
-    world = env.world
+    policy = TrafficPolicy(planner.eval(), cfg.model, mode="greedy")
+    env.set_seed(int(seed))
+    td = env.reset()
+    world = getattr(env.world, "current", env.world)  # under env=mix: the scenario's own World
     hw = world.env
+    view = GIF_VIEWS.get(world.scenario, GIF_VIEWS["highway"])
+    size, scaling = size or view[0], scaling or view[1]
     # rgb_array rendering switched on after creation: highway-env reads render_mode at render() time
     # and already renders offscreen for any mode but "human".
     hw.render_mode = "rgb_array"
@@ -471,7 +484,8 @@ def save_episode_gif(cfg, planner, path: str | Path, seed: int, duration: float 
                 vid = getattr(v, "forsim_id", None)
                 v.color = AV_RGB if vid == 0 else CBV_RGB if vid in cbvs else None
             image = Image.fromarray(np.asarray(hw.render()).copy())
-            ImageDraw.Draw(image).text((6, 4), f"t = {world.time:4.1f} s   AV red, CBVs purple", fill=(255, 255, 255))
+            ImageDraw.Draw(image).text((6, 4), f"{world.scenario}   t = {world.time:4.1f} s   AV red, CBVs purple",
+                                       fill=(255, 255, 255))
             frames.append(image)
         count[0] += 1
 
@@ -482,10 +496,7 @@ def save_episode_gif(cfg, planner, path: str | Path, seed: int, duration: float 
         render()
 
     world.step_frame = step_and_render  # this instance only: every simulated frame is drawn
-    policy = TrafficPolicy(planner.eval(), cfg.model, mode="greedy")
-    env.set_seed(int(seed))
     with torch.no_grad():
-        td = env.reset()
         render()
         while True:
             td = policy(td)

@@ -71,7 +71,7 @@ def test_driver_parameters_are_drawn_as_configured():
 
 
 def test_road_keys_are_drawn_as_configured():
-    spec = human().road
+    spec = human().road.highway
     rng = np.random.default_rng(1)
     for key in spec:
         check_sample(key, draw(spec[key], rng, N_DRAWS).astype(float), spec[key])
@@ -116,7 +116,7 @@ def test_a_human_episode_has_drawn_drivers_and_another_road(human_world):
         assert v.reaction_frames == round(d["reaction_time"] / world.dt)
     # The road: a drawn lane count and traffic, not the evaluation's.
     lanes = world.env.config["lanes_count"]
-    assert lanes in cfg.demos.road.lanes_count["values"] and lanes != cfg.env.highway.lanes_count
+    assert lanes in cfg.demos.road.highway.lanes_count["values"] and lanes != cfg.env.highway.lanes_count
     assert len(world.road.network.graph["0"]["1"]) == lanes
     assert len(vehicles) == world.env.config["vehicles_count"] + 1  # and the AV
     assert world.env.config["vehicles_count"] != cfg.env.highway.vehicles_count or \

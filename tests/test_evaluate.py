@@ -35,7 +35,10 @@ def test_evaluation_writes_rewards_r_and_episode_metrics(tiny_cfg, tiny_pretrain
     assert metrics.R == pytest.approx(rewarded.reward.mean(), rel=1e-6)
 
     # One row per evaluation episode, its seed, and parts that pool to metrics.csv's values.
-    assert tuple(per_episode.columns) == episode_columns()
+    # and its scenario (the env's, outside env=mix), as in every tick of the log.
+    assert tuple(c for c in per_episode.columns if c != "scenario") == episode_columns()
+    assert list(per_episode.columns[:3]) == ["episode", "seed", "scenario"]
+    assert set(per_episode.scenario) == set(log.scenario) == {"highway"}
     assert per_episode.episode.tolist() == [0, 1]
     assert per_episode.seed.tolist() == episode_seeds("eval", int(cfg.seed), 2)
     assert per_episode["R.cbv_steps"].sum() == len(rewarded)

@@ -18,19 +18,56 @@
 # with the reason given. The IDM exponent delta stays highway-env's 4 (T&K, THH); not drawn.
 name: human
 
-# highway-env config keys of the logged roads, drawn per episode (the evaluation's: conf/env/highway.yaml).
+# highway-env config keys of the logged roads, per scenario (cfg.env.name; under env=mix, each episode's
+# scenario), drawn per episode. The evaluation's values are in conf/env/<scenario>.yaml.
 road:
-  lanes_count:          # [lanes] our choice: never the evaluation's 4, narrower and wider roads
-    dist: choice
-    values: [2, 3, 5]
-  vehicles_count:       # [vehicles] our choice: around the evaluation's 20, from light to heavy traffic
-    dist: integers
-    low: 10
-    high: 40
-  vehicles_density:     # [] highway-env's spawn density (spacing x 1/density); our choice around the evaluation's 1.0
-    dist: uniform
-    low: 0.6
-    high: 2.0
+  highway:
+    lanes_count:          # [lanes] our choice: never the evaluation's 4, narrower and wider roads
+      dist: choice
+      values: [2, 3, 5]
+    vehicles_count:       # [vehicles] our choice: around the evaluation's 20, from light to heavy traffic
+      dist: integers
+      low: 10
+      high: 40
+    vehicles_density:     # [] highway-env's spawn density (spacing x 1/density); our choice around the evaluation's 1.0
+      dist: uniform
+      low: 0.6
+      high: 2.0
+  merge:
+    lanes_count:          # [lanes] our choice: never the evaluation's 2
+      dist: choice
+      values: [1, 3]
+    vehicles_count:       # [vehicles] our choice: around the evaluation's 12
+      dist: integers
+      low: 6
+      high: 24
+    before_merge_length:  # [m] of highway before the ramp converges (highway-env's 150); our choice
+      dist: uniform
+      low: 80.0
+      high: 220.0
+  roundabout:
+    roundabout_radius:    # [m] of the inner ring lane: our choice, never the evaluation's 20
+      dist: choice
+      values: [16, 24, 28]
+    roundabout_lanes:     # [lanes] of the ring: our choice, one or the evaluation's two
+      dist: choice
+      values: [1, 2]
+    vehicles_count:       # [vehicles] our choice: around the evaluation's 8
+      dist: integers
+      low: 4
+      high: 14
+  intersection:           # the junction's geometry is fixed in highway-env: only its traffic is drawn
+    initial_vehicle_count:  # [vehicles] at reset: our choice around the evaluation's 10
+      dist: integers
+      low: 5
+      high: 15
+    spawn_probability:    # [] per approach after each decision step: our choice around the evaluation's 0.6
+      dist: uniform
+      low: 0.3
+      high: 0.9
+    destination:          # the AV's exit: our choice, any of the three (the evaluation's: o1, a left turn)
+      dist: choice
+      values: [o1, o2, o3]
 
 # Per-driver IDM / MOBIL parameters (forsim.envs.world.DRIVER_PARAMETERS).
 drivers:

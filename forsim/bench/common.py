@@ -134,9 +134,9 @@ def real_states(env_cfg, n: int, seed: int = 0) -> tuple[Scene, torch.Tensor, fl
     agent being the vehicle nearest to the AV; and the mean seconds of one decision step (``dt`` frames
     of ``decision_period``: ``World.step_frame`` each, then the ``Scene`` export).
     Returns (Scene ``[n]``, centre ``[n]``, seconds)."""
-    from forsim.envs.world import World
+    from forsim.envs.mix import make_world
 
-    world = World(env_cfg)
+    world = make_world(env_cfg)
     scenes, seconds = [], []
     episode = 0
     while len(scenes) < n:

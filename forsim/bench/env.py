@@ -35,13 +35,13 @@ def run(args: argparse.Namespace) -> None:
     from torchrl.envs.utils import step_mdp
 
     from forsim.envs.highway import constant_velocity_action, make_env
-    from forsim.envs.world import World
+    from forsim.envs.mix import make_world
 
     set_threads(args.threads)
     cfg = compose([f"env={args.scenario}"])
     horizon = int(cfg.model.horizon)
     env = make_env(cfg)
-    raw, frames = World(cfg.env), World(cfg.env)
+    raw, frames = make_world(cfg.env), make_world(cfg.env)
     times = {"env": 0.0, "raw": 0.0, "frames": 0.0}
     counts = dict.fromkeys(times, 0)
     episode = 0

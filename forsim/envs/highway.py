@@ -53,7 +53,7 @@ from torchrl.envs import EnvBase
 
 from forsim.config import to_plain
 from forsim.envs.cbv import FREE, MIN_PATH_SPEED, CBVSelector
-from forsim.envs.world import World
+from forsim.envs.mix import make_world
 from forsim.reward import RewardModel, transition_reward
 from forsim.scene import ROLE_AV, ROLE_BACKGROUND, ROLE_CBV, ROLE_PAD, AgentFeature, Scene
 from forsim.sim.pid import PIDController
@@ -76,6 +76,7 @@ def scene_spec(scene: Scene, n_cbv: int) -> Composite:
         "lane_right": (-1, n_lanes - 1),
         "lane_successor": (-1, n_lanes - 1),
         "lane_branches": (-1, n_lanes - 1),
+        "agent_route": (-1, n_lanes - 1),
     }
     specs = {}
     for key, value in td.items():
@@ -111,20 +112,22 @@ class TrafficEnv(EnvBase):
     ``reward``: the ``forsim.reward.RewardModel`` of the per-slot reward;
     ``seed``: initial seed of the episode-seed generator; ``pid``: a ``PIDController`` (RIFT gains);
     ``cbv_control``: ``"policy"`` or ``"idm"`` (module docstring); ``cbv_routes``: choose CBVs by
-    conflicts along the vehicles' routes too (junctions; ``forsim.envs.cbv``).
+    conflicts along the vehicles' routes too (junctions; ``forsim.envs.cbv``); ``mix``, ``scenarios``:
+    ``env=mix``'s weights and scenario configs (``forsim.envs.mix``: each episode's scenario is drawn by its
+    seed; ``duration`` None then leaves each scenario its own).
     ``highway``, ``scene`` and ``reward`` have no defaults: :func:`make_env` takes them from the run config.
     """
 
     def __init__(
         self,
         *,
-        highway: Mapping,
         scene: Mapping,
+        highway: Mapping | None = None,
         reward: RewardModel,
         scenario: str = "highway",
         dt: float = 0.1,
         decision_period: float = 0.5,
-        duration: float = 40.0,
+        duration: float | None = 40.0,
         n_cbv: int = 2,
         cbv_radius: float = 60.0,
         cbv_release_radius: float = 80.0,
@@ -134,6 +137,8 @@ class TrafficEnv(EnvBase):
         pid: PIDController | None = None,
         cbv_control: str = "policy",
         cbv_routes: bool = False,
+        mix: Mapping | None = None,
+        scenarios: Mapping | None = None,
     ):
         super().__init__(batch_size=torch.Size([]))
         if horizon < 1:
@@ -141,15 +146,17 @@ class TrafficEnv(EnvBase):
         if cbv_control not in CBV_CONTROLS:
             raise ValueError(f"cbv_control={cbv_control!r}: one of {CBV_CONTROLS}")
         self.cbv_control = cbv_control
-        self.cbv_routes = bool(cbv_routes)
-        self.env_cfg = {
-            "scenario": scenario, "dt": dt, "decision_period": decision_period, "duration": duration,
-            "highway": to_plain(highway), "scene": to_plain(scene),
-        }
         self.name = name or scenario
+        self.env_cfg = {
+            "name": self.name, "scenario": scenario, "dt": dt, "decision_period": decision_period,
+            "duration": duration, "n_cbv": n_cbv, "cbv_routes": bool(cbv_routes), "highway": to_plain(highway or {}),
+            "scene": to_plain(scene),
+        }
+        if mix is not None:
+            self.env_cfg.update(mix=to_plain(mix), scenarios=to_plain(scenarios))
         self.n_cbv, self.horizon, self.dt = int(n_cbv), int(horizon), float(dt)
         self.reward_model = reward
-        self.world = World(self.env_cfg)
+        self.world = make_world(self.env_cfg, duration=duration)
         self.frames = self.world.frames_per_decision
         self.selector = CBVSelector(self.n_cbv, float(cbv_radius), float(cbv_release_radius))
         self.pid = pid or PIDController()
@@ -309,7 +316,7 @@ class TrafficEnv(EnvBase):
         ref_yaw = lane.heading_at(lane.local_coordinates(world.av.position)[0])
         available = (ids != 0) & ~crashed & on_road
         paths = None
-        if self.cbv_routes:  # junctions: conflicts along the vehicles' routes (forsim.envs.cbv)
+        if world.cbv_routes:  # junctions: conflicts along the vehicles' routes (forsim.envs.cbv)
             paths = world.route_paths(ids, self.selector.horizon, PATH_STEP, MIN_PATH_SPEED)
         slots = self.selector.fill(xy[av], ref_yaw, vel[av], ids, xy, vel, available, skip=freed, paths=paths,
                                    av_path=None if paths is None else paths[av], path_step=PATH_STEP)

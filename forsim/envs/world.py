@@ -59,7 +59,16 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from forsim.config import to_plain
-from forsim.scene import MAX_BRANCHES, N_AGENT_FEATURES, ROLE_AV, ROLE_BACKGROUND, ROLE_CBV, ROLE_PAD, Scene
+from forsim.scene import (
+    MAX_BRANCHES,
+    N_AGENT_FEATURES,
+    ROLE_AV,
+    ROLE_BACKGROUND,
+    ROLE_CBV,
+    ROLE_PAD,
+    ROUTE_LANES,
+    Scene,
+)
 
 # Scenario names -> highway-env ids. The junctions are highway-env's, with the AV given the route
 # highway-env plans for its ego vehicle: the roundabout's from the south entry to the north exit
@@ -102,16 +111,26 @@ def highway_config(env_cfg: Mapping) -> dict:
     return config
 
 
-class _LaneMap:
-    """Every lane of a static road network as arrays; ``crop`` builds the Scene's lane fields."""
+def lane_points(scene_cfg: Mapping) -> int:
+    """P, the points of a cropped lane of the Scene export: ``crop_back + crop_ahead`` every ``lane_spacing``."""
+    span = float(scene_cfg["crop_back"]) + float(scene_cfg["crop_ahead"])
+    return round(span / float(scene_cfg["lane_spacing"])) + 1
 
-    def __init__(self, network, spacing: float, crop_back: float, crop_ahead: float, max_lanes: int):
+
+class _LaneMap:
+    """Every lane of a static road network as arrays; ``crop`` builds the Scene's lane fields, ``[L, P]``
+    with ``L = max_lanes`` and ``P = pad_points`` (default: the crop's own points; more pads them invalid)."""
+
+    def __init__(self, network, spacing: float, crop_back: float, crop_ahead: float, max_lanes: int,
+                 pad_points: int | None = None):
         self.spacing, self.back, self.max_lanes = spacing, crop_back, max_lanes
         self.points = round((crop_back + crop_ahead) / spacing) + 1
+        self.pad_points = self.points if pad_points is None else int(pad_points)
         keys = [(f, t, i) for f, tos in network.graph.items() for t, lanes in tos.items() for i in range(len(lanes))]
         self.keys = keys
         self.lanes = [network.get_lane(k) for k in keys]
-        index = {k: j for j, k in enumerate(keys)}
+        index = self.index = {k: j for j, k in enumerate(keys)}
+        self.network = network
         tab_lon, tab_s, tab_xy, offsets, lengths = [], [], [], [], []
         offset = 0.0
         for lane in self.lanes:
@@ -152,6 +171,10 @@ class _LaneMap:
         lane = network.get_lane(key)
         end = lane.heading_at(lane.length)
         return math.cos(network.get_lane(nxt).heading_at(0.0) - end) < 0.0
+
+    def turns_back(self, j: int, key) -> bool:
+        """``_turns_back`` from map lane ``j`` onto the lane ``key``."""
+        return self._turns_back(self.network, self.keys[j], key)
 
     @classmethod
     def _successor(cls, network, key, index) -> int:
@@ -212,14 +235,14 @@ class _LaneMap:
         candidates = np.flatnonzero(n_valid >= 2)
         kept = candidates[np.argsort(distance[candidates], kind="stable")][: self.max_lanes]
         k = len(kept)
-        L, P = self.max_lanes, self.points
+        L, P, own = self.max_lanes, self.pad_points, self.points
         remap = np.full(len(self.lanes) + 1, -1)  # the extra entry maps -1 to -1
         remap[kept] = np.arange(k)
 
         lanes = np.zeros((L, P, 2), np.float32)
         point_valid = np.zeros((L, P), bool)
-        lanes[:k] = xy[kept]
-        point_valid[:k] = valid[kept]
+        lanes[:k, :own] = xy[kept]
+        point_valid[:k, :own] = valid[kept]
         first = point_valid[:k].argmax(1)
         lanes[:k] *= point_valid[:k, :, None]
 
@@ -365,6 +388,19 @@ class HumanDriver(IDMVehicle):
             self.position = position
 
 
+def _road_spec(domain: Mapping, scenario: str) -> Mapping | None:
+    """The road draws of ``domain`` (``cfg.demos``) for ``scenario``: ``domain.road[scenario]``; None where
+    the domain keeps the world's roads (no ``road``, or a null entry)."""
+    roads = domain.get("road")
+    if not roads:
+        return None
+    if scenario not in roads:
+        raise ValueError(f"the driving logs' domain demos={domain.get('name')} draws no road for the scenario "
+                         f"{scenario!r} (it has {sorted(roads)}): add road.{scenario} to its conf/demos/ file "
+                         f"(highway-env config keys of that scenario), or road.{scenario}: null to keep its road")
+    return roads[scenario]
+
+
 class World:
     """One highway-env world for ``cfg.env`` (see the module docstring).
 
@@ -373,16 +409,24 @@ class World:
         seed: reset right away with this seed (else call ``reset``).
         duration: episode length [s] for ``done``; default ``env_cfg.duration`` (the driving logs use
             ``budget.demos.duration``).
-        domain: the driving logs' domain (``cfg.demos``): ``road`` (highway-env config keys -> a value or
-            a distribution, drawn per episode) and ``drivers`` (``DRIVER_PARAMETERS`` -> distributions);
-            None, or a null entry, keeps highway-env's own road or drivers.
+        domain: the driving logs' domain (``cfg.demos``): ``road`` (per scenario name, highway-env config
+            keys -> a value or a distribution, drawn per episode) and ``drivers`` (``DRIVER_PARAMETERS`` ->
+            distributions); None, or a null entry, keeps highway-env's own road or drivers.
+        pad_points: export every lane with this many points (the last ones invalid), not the crop's own
+            ``lane_points(scene)``: the worlds of ``env=mix`` share one Scene shape (``forsim.envs.mix``).
+
+    ``scenario`` is the scenario's name (``cfg.env.name``: highway, merge, roundabout, intersection),
+    ``cbv_routes`` whether its CBVs are chosen by conflicts along routes (``cfg.env.cbv_routes``).
     """
 
     def __init__(self, env_cfg: Any, seed: int | None = None, duration: float | None = None,
-                 domain: Mapping | None = None):
+                 domain: Mapping | None = None, pad_points: int | None = None):
         cfg = to_plain(env_cfg)
         domain = to_plain(domain) if domain is not None else {}
-        self.road_spec, self.driver_spec = domain.get("road"), domain.get("drivers")
+        self.scenario = str(cfg.get("name") or cfg["scenario"])
+        self.cbv_routes = bool(cfg.get("cbv_routes", False))
+        self.road_spec, self.driver_spec = _road_spec(domain, self.scenario), domain.get("drivers")
+        self.pad_points = pad_points
         self.dt = float(cfg["dt"])
         self.frames_per_decision = round(float(cfg["decision_period"]) / self.dt)
         self.duration = float(cfg["duration"] if duration is None else duration)
@@ -430,11 +474,11 @@ class World:
                 v.forsim_id = self._next_id
                 self._next_id += 1
         if self._map is None or env.road.network is not self._map_road:
-            self._map = _LaneMap(
-                env.road.network, self.lane_spacing, self.crop_back, self.crop_ahead, self.max_lanes
-            )
+            self._map = _LaneMap(env.road.network, self.lane_spacing, self.crop_back, self.crop_ahead,
+                                 self.max_lanes, self.pad_points)
             self._map_road = env.road.network
         self._overridden = set()
+        self._routes: dict[tuple, list[int]] = {}
         self.frame = 0
         capacity = max(self._next_id, 8)
         self._hist = np.zeros((self.history, capacity, N_AGENT_FEATURES), np.float32)
@@ -597,6 +641,35 @@ class World:
                 out[m, k] = lane.position(speed * t - start, 0.0)
         return out
 
+    def route_lanes(self, v: Vehicle) -> list[int]:
+        """The lanes ``v`` drives on from its current one, as indices into the lane map (at most
+        ``ROUTE_LANES``): its ``lane_index``, then at each lane's end highway-env's ``next_lane`` with its
+        planned route (``vehicle.route``, from its current road on, as ``route_paths`` takes it; without
+        one, the route-less rule of ``_LaneMap.successor``). Cached per vehicle, lane and route."""
+        route = [tuple(r) for r in (getattr(v, "route", None) or [])]
+        key = (self._id(v), tuple(v.lane_index), tuple(route))
+        cached = self._routes.get(key)
+        if cached is not None:
+            return cached
+        network, index = self.env.road.network, tuple(v.lane_index)
+        roads = [r[:2] for r in route]
+        route = route[roads.index(index[:2]):] if index[:2] in roads else []
+        lanes = [self._map.index[index]]
+        while len(lanes) < ROUTE_LANES:
+            successor = int(self._map.successor[lanes[-1]])
+            if route:
+                lane = network.get_lane(index)
+                nxt = network.next_lane(index, route=route, position=lane.position(lane.length, 0.0))
+                step = -1 if nxt == index or self._map.turns_back(lanes[-1], nxt) else self._map.index[nxt]
+            else:  # no route: where a vehicle without one goes (no graph walk needed)
+                step = successor
+            if step < 0:
+                break
+            lanes.append(step)
+            index = self._map.keys[step]
+        self._routes[key] = lanes
+        return lanes
+
     # --- export --------------------------------------------------------------------------------------
 
     def _record(self) -> None:
@@ -663,6 +736,13 @@ class World:
         agent_id[:n] = sel
         lanes, kept = self._map.crop(self.av.position)
         self.scene_lanes = [self._map.keys[j] for j in kept]
+        remap = np.full(len(self._map.keys) + 1, -1, np.int64)  # map lane -> Scene lane; the extra maps -1
+        remap[kept] = np.arange(len(kept))
+        route = np.full((N, ROUTE_LANES), -1, np.int64)
+        by_id = {self._id(v): v for v in self.env.road.vehicles}
+        for row, vid in enumerate(sel):
+            lanes_ahead = self.route_lanes(by_id[int(vid)])
+            route[row, : len(lanes_ahead)] = remap[lanes_ahead]
         return Scene(
             agents=torch.from_numpy(agents),
             agent_valid=torch.from_numpy(valid),
@@ -670,6 +750,7 @@ class World:
             cbv_slot=torch.from_numpy(cbv_slot),
             agent_id=torch.from_numpy(agent_id),
             time=torch.tensor(self.time, dtype=torch.float32),
+            agent_route=torch.from_numpy(route),
             batch_size=[],
             **lanes,
         )

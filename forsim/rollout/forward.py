@@ -113,7 +113,9 @@ def _branch_scene(scene: Scene, agents: torch.Tensor, agent_valid: torch.Tensor,
     """The virtual Scene of the branches: ``agents [B, G, N, H, F]`` (a window of the buffer),
     ``agent_valid [B, 1, N, H]``; everything else the real ``scene [B]``'s, as ``[B, 1, ...]`` views."""
     one = {name: getattr(scene, name).unsqueeze(1) for name in ("role", "cbv_slot", "agent_id", *MAP_FIELDS)}
-    return Scene(agents=agents, agent_valid=agent_valid, time=t, batch_size=[], **one)
+    # The virtual agents keep their real routes: a re-plan continues ref 0 where the route goes.
+    route = None if scene.agent_route is None else scene.agent_route.unsqueeze(1)
+    return Scene(agents=agents, agent_valid=agent_valid, time=t, agent_route=route, batch_size=[], **one)
 
 
 def world_candidates(features: TensorDict, planner_out: TensorDict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

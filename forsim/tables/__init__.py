@@ -39,6 +39,11 @@ evaluation episode seed (the same scenarios driven by both rows), with its 95 % 
 (the pairs resampled within seeds) and ``*`` where the interval excludes 0. Where the baseline row has
 no run (or is not a row of the table) the view says so and is skipped.
 
+Runs of ``env=mix`` are also broken down by scenario (``runs.scenario_runs``, unless ``--no-scenarios``):
+each table of the mix is followed by one per scenario (``env=mix/roundabout``, ...), its cells computed on
+that scenario's evaluation episodes alone (``scenario_metrics.csv``), and its paired view on the pairs of
+those episodes.
+
 Writes (``render``) to ``--out`` (default: the first folder) ``tables.md`` (the tables, then the
 paired views), ``tables.tex`` (booktabs; needs ``\\usepackage{booktabs,xcolor}`` and the ``DarkBlue``
 colour, see the file's header), ``results.csv`` (one row per run: identity, status, reason, folder, the
@@ -60,7 +65,7 @@ from pathlib import Path
 
 from .aggregate import TABLES, PairedView, Table, TableResult, build_tables, paired_view
 from .render import paired_markdown, to_markdown, write_outputs
-from .runs import Run, find_runs, read_run
+from .runs import Run, find_runs, read_run, scenario_runs
 
 __all__ = ["DEFAULT_BASELINE", "TABLES", "NoTables", "PairedView", "Report", "Run", "Table", "TableResult",
            "build_tables", "find_runs", "make_tables", "paired_view", "read_run"]
@@ -97,12 +102,16 @@ def _no_tables_reason(folders: Sequence[str | Path], runs: Sequence[Run]) -> str
 
 
 def make_tables(folders: Sequence[str | Path], out: str | Path | None = None, figures: bool = True,
-                curves: bool = True, tables: Sequence[str] | None = None, baseline: str = DEFAULT_BASELINE) -> Report:
+                curves: bool = True, tables: Sequence[str] | None = None, baseline: str = DEFAULT_BASELINE,
+                by_scenario: bool = True) -> Report:
     """Find the runs below ``folders``, build the tables (``tables``: only these, e.g. ``["I", "II"]``)
-    and their paired views against the row ``baseline`` (a row key of ``forsim.rows``), and write every
+    and their paired views against the row ``baseline`` (a row key of ``forsim.rows``), with the
+    breakdown of ``env=mix`` runs by scenario unless ``by_scenario`` is False, and write every
     output file into ``out`` (default: the first folder). Warnings are logged and returned. Raises
     ``NoTables`` (having written nothing) where no table can be made."""
     runs = find_runs(folders)
+    if by_scenario:
+        runs += [sub for r in runs for sub in scenario_runs(r)]
     warnings = [f"{r.path}: skipped: {r.reason}" for r in runs if r.status == "skipped"]
     results = build_tables(runs, tables)
     warnings += [w for res in results for w in res.warnings]

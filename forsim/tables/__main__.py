@@ -40,11 +40,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                              f"default {DEFAULT_BASELINE})")
     parser.add_argument("--no-figures", action="store_true", help="skip the bar charts")
     parser.add_argument("--no-curves", action="store_true", help="skip the runs' training-curve figures")
+    parser.add_argument("--no-scenarios", action="store_true",
+                        help="no per-scenario breakdown of env=mix runs (tables of the whole mix only)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
         report = make_tables(args.folders, args.out, figures=not args.no_figures, curves=not args.no_curves,
-                             tables=args.tables, baseline=args.baseline)
+                             tables=args.tables, baseline=args.baseline, by_scenario=not args.no_scenarios)
     except NoTables as err:
         print(f"python -m forsim.tables: no table written: {err}", file=sys.stderr)
         return 1

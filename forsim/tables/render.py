@@ -229,5 +229,6 @@ def write_outputs(markdown: str, results: Sequence[TableResult], runs: Sequence[
                 files.append(viz.plot_metric_bars(r.frame(), r.table.columns, out / f"bars_{r.slug}{suffix}.png",
                                                   title=r.title))
         if curves:
-            files += [viz.plot_training_curves(run.path) for run in runs if viz.scalar_files(run.path)]
+            files += [viz.plot_training_curves(run.path) for run in runs
+                      if run.scenario is None and viz.scalar_files(run.path)]
     return files

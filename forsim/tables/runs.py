@@ -10,6 +10,11 @@ A *run folder* is a folder with ``metrics.csv`` or ``.hydra/config.yaml``. Its `
   ``metrics.csv`` (or the last line of the ``FAILED`` file a sweep job leaves);
 - ``skipped``: neither gives an identity; ``reason`` names the problem of both files.
 
+A run of ``env=mix`` with ``scenario_metrics.csv`` (``forsim.evaluate``) also gives one *scenario run*
+per scenario (``scenario_runs``): the same folder and identity with ``env`` = ``mix/<scenario>``, that
+scenario's metrics and its episodes only, so that every table of the mix is broken down by scenario in
+tables of its own.
+
 An ``ok`` run's ``episodes`` is its ``episode_metrics.csv`` (one row per evaluation episode, the columns
 of ``forsim.metrics.episode_columns()``, unique episode seeds), or None with ``episodes_reason`` saying
 why (a run from before forsim wrote it, a damaged file): its cells then get no bootstrap interval.
@@ -57,6 +62,7 @@ class Run:
     tables: dict[str, str] = field(default_factory=dict)  # table name -> row key, of the tables produced
     episodes: pd.DataFrame | None = field(default=None, repr=False)  # episode_metrics.csv (ok runs)
     episodes_reason: str = ""  # why ``episodes`` is None
+    scenario: str | None = None  # a scenario run's scenario (``scenario_runs``); None for a whole run
 
     def identity(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in IDENTITY}
@@ -194,3 +200,32 @@ def find_runs(folders: Iterable[str | Path]) -> list[Run]:
             else:
                 dirnames[:] = sorted(d for d in dirnames if d != ".hydra")
     return sorted(runs, key=lambda r: str(r.path))
+
+
+def scenario_runs(run: Run) -> list[Run]:
+    """The scenario runs of an ``ok`` run (see the module docstring), from its ``scenario_metrics.csv``
+    (none if it has none; an unusable file is skipped with a warning): each with that row's metrics and
+    the episodes of ``episode_metrics.csv`` whose ``scenario`` is it (None where the file lacks the column)."""
+    path = run.path / "scenario_metrics.csv"
+    if run.status != "ok" or not path.exists():
+        return []
+    frame, why = _read_csv(path, ["scenario", *metric_keys()], "")
+    if frame is None:
+        log.warning("%s: no breakdown by scenario: %s", run.path, why)
+        return []
+    out = []
+    for _, row in frame.iterrows():
+        name = str(row["scenario"])
+        episodes, reason = run.episodes, run.episodes_reason
+        if episodes is not None and "scenario" in episodes:
+            episodes = episodes[episodes.scenario == name].reset_index(drop=True)
+        elif episodes is not None:
+            episodes, reason = None, "episode_metrics.csv names no scenario"
+        try:
+            metrics = {k: float(row[k]) for k in metric_keys()}
+        except (TypeError, ValueError) as err:
+            log.warning("%s: scenario %s skipped: a value is not a number (%s)", path, name, err)
+            continue
+        out.append(Run(run.path, "ok", **{**run.identity(), "env": f"{run.env}/{name}"}, metrics=metrics,
+                       episodes=episodes, episodes_reason=reason, scenario=name))
+    return out
