@@ -25,6 +25,8 @@ device: cpu
 cache_dir: ${oc.env:FORSIM_CACHE,outputs/cache}
 # Torch intra-op threads; null leaves torch's default.
 threads: null
+# Processes that play the driving logs' episodes (the same logs for any number); null: one per core.
+workers: null
 # A pre-trained checkpoint (forsim.pretrain) to use instead of the cached/pre-trained one.
 pretrain_checkpoint: null
 
@@ -43,7 +45,7 @@ hydra:
   job:
     config:
       override_dirname:
-        exclude_keys: [sweep, cache_dir, threads, hydra.launcher.n_jobs, hydra/launcher]
+        exclude_keys: [sweep, cache_dir, threads, workers, hydra.launcher.n_jobs, hydra/launcher]
   help:
     app_name: forsim
     header: |

@@ -30,7 +30,10 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import multiprocessing
+import os
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -116,33 +119,69 @@ def _futures(scenes: list[Scene], step_frames: np.ndarray, states, horizon: int)
     return future, valid
 
 
+def _episode_logs(world, episode: int, seed: int, duration: float, horizon: int) -> dict | None:
+    """One episode's logs as plain NumPy arrays (``scene`` a dict of the Scene's fields), or None if it
+    recorded no decision step. NumPy, not tensors: a worker process hands it back by pickling."""
+    scenes, step_frames, states = _episode(world, int(seed), duration, horizon)
+    if not scenes:
+        return None
+    future, valid = _futures(scenes, step_frames, states, horizon)
+    stacked, S = torch.stack(scenes), len(scenes)
+    return {
+        "scene": {name: getattr(stacked, name).numpy() for name in _scene_fields()},
+        "future": future, "future_valid": valid,
+        "episode": np.full(S, episode, np.int64), "step": step_frames // world.frames_per_decision,
+        "seed": np.full(S, int(seed), np.int64),
+    }
+
+
+_WORKER: dict = {}  # a log-building worker process's own world and settings (_init_worker)
+
+
+def _init_worker(env_cfg: Any, duration: float, horizon: int, domain: Any) -> None:
+    torch.set_num_threads(1)
+    _WORKER.update(world=make_world(env_cfg, duration=duration, domain=domain), duration=duration, horizon=horizon)
+
+
+def _worker_episode(episode: int, seed: int) -> dict | None:
+    return _episode_logs(_WORKER["world"], episode, seed, _WORKER["duration"], _WORKER["horizon"])
+
+
 def build_demos(
-    env_cfg: Any, seeds: Sequence[int], duration: float, horizon: int, progress: bool = True, domain: Any = None
+    env_cfg: Any, seeds: Sequence[int], duration: float, horizon: int, progress: bool = True, domain: Any = None,
+    workers: int = 1,
 ) -> TensorDict:
     """Driving logs of one episode per seed (see the module docstring); ``[S]`` TensorDict. ``domain``:
-    ``cfg.demos`` (None: the world's own drivers and road)."""
-    world = make_world(env_cfg, duration=duration, domain=domain)
-    parts = []
-    for episode, seed in enumerate(tqdm(seeds, desc="driving logs", unit="episode", disable=not progress)):
-        scenes, step_frames, states = _episode(world, int(seed), duration, horizon)
-        if not scenes:
-            continue
-        future, valid = _futures(scenes, step_frames, states, horizon)
-        S = len(scenes)
-        parts.append(
-            TensorDict(
-                scene=torch.stack(scenes),
-                future=torch.from_numpy(future),
-                future_valid=torch.from_numpy(valid),
-                episode=torch.full((S,), episode, dtype=torch.int64),
-                step=torch.from_numpy(step_frames // world.frames_per_decision),
-                seed=torch.full((S,), int(seed), dtype=torch.int64),
-                batch_size=[S],
-            )
-        )
+    ``cfg.demos`` (None: the world's own drivers and road). ``workers`` > 1 plays the episodes in that many
+    processes (each with its own world; an episode depends on its seed alone, so the logs are the same)."""
+    env_cfg, domain = to_plain(env_cfg), None if domain is None else to_plain(domain)
+    bar = tqdm(total=len(seeds), desc="driving logs", unit="episode", disable=not progress)
+    workers = max(1, min(int(workers), len(seeds)))
+    if workers == 1:
+        world = make_world(env_cfg, duration=duration, domain=domain)
+        episodes = []
+        for episode, seed in enumerate(seeds):
+            episodes.append(_episode_logs(world, episode, int(seed), duration, horizon))
+            bar.update()
+    else:
+        # spawn, not fork: a forked child of a process whose torch thread pool has run can deadlock.
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
+                                 initargs=(env_cfg, duration, horizon, domain)) as pool:
+            futures = [pool.submit(_worker_episode, episode, int(seed)) for episode, seed in enumerate(seeds)]
+            for future in as_completed(futures):
+                future.result()
+                bar.update()
+            episodes = [f.result() for f in futures]
+    bar.close()
+    parts = [e for e in episodes if e is not None]
     if not parts:
         raise RuntimeError("no decision step was recorded: every episode ended at its first frame")
-    return torch.cat(parts)
+    joined = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "scene"}
+    scene = {k: torch.from_numpy(np.concatenate([p["scene"][k] for p in parts])) for k in parts[0]["scene"]}
+    S = len(joined["episode"])
+    return TensorDict(scene=Scene(**scene, batch_size=[S]), **{k: torch.from_numpy(v) for k, v in joined.items()},
+                      batch_size=[S])
 
 
 # --- cache ------------------------------------------------------------------------------------------
@@ -217,6 +256,12 @@ def load_demos(path: Path, key: dict) -> TensorDict:
     )
 
 
+def log_workers(cfg: Any) -> int:
+    """The processes that build the driving logs: ``cfg.workers``, or one per core (null)."""
+    workers = cfg.get("workers")
+    return int(workers) if workers is not None else (os.cpu_count() or 1)
+
+
 def load_or_build_demos(cfg: Any, progress: bool = True) -> TensorDict:
     """The driving logs for ``cfg`` (``env``, ``demos``, ``budget.demos``, ``model.horizon``, ``seed``), from
     ``<cache_dir>/demos/<hash>.pt`` if a good file is there, else built (training seeds of
@@ -229,7 +274,7 @@ def load_or_build_demos(cfg: Any, progress: bool = True) -> TensorDict:
         log.info("building driving logs (demos=%s): %d episodes of %.0f s", key["domain"]["name"], len(seeds),
                  demos["duration"])
         return build_demos(cfg.env, seeds, float(demos["duration"]), key["horizon"], progress=progress,
-                           domain=key["domain"])
+                           domain=key["domain"], workers=log_workers(cfg))
 
     return cached(
         demos_path(cfg),

@@ -94,7 +94,7 @@ def collection_seed(cfg: DictConfig, iteration: int) -> int:
 def run_key(cfg: DictConfig) -> str:
     """Hash of everything that determines the fine-tuning result (a resumed run must match it)."""
     plain = OmegaConf.to_container(cfg, resolve=True)
-    plain.pop("cache_dir", None), plain.pop("threads", None)
+    plain.pop("cache_dir", None), plain.pop("threads", None), plain.pop("workers", None)
     return config_hash(plain)
 
 

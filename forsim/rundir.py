@@ -39,8 +39,8 @@ log = logging.getLogger(__name__)
 PENDING_PREFIX = ".hydra-pending-"
 LOCK, PID = ".run.lock", ".run.pid"
 RECORDS = {".hydra", "run.log", "FAILED", LOCK, PID}  # what a folder holds besides results
-# Keys that do not change what a run computes (where caches live, how many threads it uses).
-IGNORED_KEYS = ("cache_dir", "threads")
+# Keys that do not change what a run computes (where caches live, how many threads and processes it uses).
+IGNORED_KEYS = ("cache_dir", "threads", "workers")
 LOG_FORMAT = "[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"
 
 
