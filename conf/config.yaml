@@ -25,7 +25,8 @@ device: cpu
 cache_dir: ${oc.env:FORSIM_CACHE,outputs/cache}
 # Torch intra-op threads; null leaves torch's default.
 threads: null
-# Processes that play the driving logs' episodes (the same logs for any number); null: one per core.
+# Processes that play the driving logs' and the evaluation's episodes (the same results for any number);
+# null: one per core.
 workers: null
 # A pre-trained checkpoint (forsim.pretrain) to use instead of the cached/pre-trained one.
 pretrain_checkpoint: null

@@ -256,8 +256,9 @@ def load_demos(path: Path, key: dict) -> TensorDict:
     )
 
 
-def log_workers(cfg: Any) -> int:
-    """The processes that build the driving logs: ``cfg.workers``, or one per core (null)."""
+def process_workers(cfg: Any) -> int:
+    """The processes that play the driving logs' and the evaluation's episodes: ``cfg.workers``, or one
+    per core (null)."""
     workers = cfg.get("workers")
     return int(workers) if workers is not None else (os.cpu_count() or 1)
 
@@ -274,7 +275,7 @@ def load_or_build_demos(cfg: Any, progress: bool = True) -> TensorDict:
         log.info("building driving logs (demos=%s): %d episodes of %.0f s", key["domain"]["name"], len(seeds),
                  demos["duration"])
         return build_demos(cfg.env, seeds, float(demos["duration"]), key["horizon"], progress=progress,
-                           domain=key["domain"], workers=log_workers(cfg))
+                           domain=key["domain"], workers=process_workers(cfg))
 
     return cached(
         demos_path(cfg),

@@ -29,6 +29,8 @@ reward: it is dropped with a warning.
 from __future__ import annotations
 
 import logging
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -39,12 +41,12 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from forsim.cache import atomic_write
-from forsim.demos import episode_seeds
+from forsim.demos import episode_seeds, process_workers
 from forsim.envs.highway import GROUP, make_env
 from forsim.envs.mix import is_mix
 from forsim.metrics import compute_metrics, episode_metrics, run_identity
 from forsim.policy import TrafficPolicy, scene_of
-from forsim.scene import ROLE_AV, ROLE_CBV, ROLE_PAD, AgentFeature
+from forsim.scene import ROLE_AV, ROLE_CBV, ROLE_PAD, AgentFeature, trim_lanes
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +57,7 @@ COLUMNS = ["x", "y", "yaw", "speed", "length", "width", "acc", "steer"]
 def _new_frames(td: TensorDictBase, frames: int, episode: int, seed: int, scenario: str, tick0: int, dt: float,
                 crashed_ids: set[int]) -> pd.DataFrame:
     """Rows of the ``frames`` newest history frames of the observed Scene (all valid agents)."""
-    scene = scene_of(td)
+    scene = trim_lanes(scene_of(td))
     hist = scene.agents[:, -frames:, :]  # [N, f, F]
     valid = scene.agent_valid[:, -frames:] & (scene.role != ROLE_PAD)[:, None]
     xy = hist[..., [AgentFeature.X, AgentFeature.Y]]
@@ -96,11 +98,15 @@ def _step_rewards(rows: pd.DataFrame, td: TensorDictBase, last_tick: int) -> np.
 
 
 @torch.no_grad()
-def run_episodes(env, policy: TrafficPolicy, seeds: list[int], progress: bool = True) -> pd.DataFrame:
-    """One episode per highway-env seed; returns the per-tick log (see the module docstring)."""
+def run_episodes(env, policy: TrafficPolicy, seeds: list[int], progress: bool = True,
+                 episodes: list[int] | None = None) -> pd.DataFrame:
+    """One episode per highway-env seed; returns the per-tick log (see the module docstring).
+    ``episodes``: the episode index of each seed (default 0, 1, ...)."""
     frames, dt = env.frames, env.dt
     parts = []
-    for episode, seed in enumerate(tqdm(seeds, desc="evaluation", unit="episode", disable=not progress)):
+    episodes = list(range(len(seeds))) if episodes is None else episodes
+    for episode, seed in tqdm(list(zip(episodes, seeds, strict=True)), desc="evaluation", unit="episode",
+                              disable=not progress):
         env.set_seed(int(seed))
         td = env.reset()
         tick, crashed = 0, set()
@@ -120,14 +126,45 @@ def run_episodes(env, policy: TrafficPolicy, seeds: list[int], progress: bool = 
     return pd.concat(parts, ignore_index=True)
 
 
+def _play(cfg_plain: dict, planner, seeds: list[int], episodes: list[int], progress: bool) -> pd.DataFrame:
+    """The episodes ``seeds`` (indices ``episodes``) with their own env and greedy policy (one process's
+    share of :func:`play_evaluation`)."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.create(cfg_plain)
+    env = make_env(cfg, reward=cfg.reward, duration=float(cfg.budget.eval.duration))
+    return run_episodes(env, TrafficPolicy(planner, cfg.model, mode="greedy"), seeds, progress, episodes)
+
+
+def _play_in_worker(cfg_plain: dict, planner, seeds: list[int], episodes: list[int]) -> pd.DataFrame:
+    torch.set_num_threads(1)
+    return _play(cfg_plain, planner, seeds, episodes, progress=False)
+
+
+def play_evaluation(cfg: Any, planner, seeds: list[int], workers: int = 1) -> pd.DataFrame:
+    """The greedy evaluation episodes of ``seeds`` (see the module docstring), in ``workers`` processes
+    (each episode depends on its seed alone: the same log, in episode order, for any number)."""
+    from omegaconf import OmegaConf
+
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    workers = max(1, min(int(workers), len(seeds)))
+    if workers == 1:
+        return _play(plain, planner, seeds, list(range(len(seeds))), progress=True)
+    shares = [list(range(len(seeds)))[k::workers] for k in range(workers)]  # interleaved: mixed lengths
+    log.info("evaluation: %d episodes in %d processes", len(seeds), workers)
+    # spawn, not fork: a forked child of a process whose torch thread pool has run can deadlock.
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        parts = list(pool.map(_play_in_worker, [plain] * workers, [planner] * workers,
+                              [[seeds[i] for i in share] for share in shares], shares))
+    return pd.concat(parts).sort_values("episode", kind="stable").reset_index(drop=True)
+
+
 def evaluate_stage(cfg: Any, planner, run_dir: Path) -> dict:
     """Stage 4: evaluate ``planner`` (the fine-tuned one, or for ``algo=il`` the pre-trained one) on the
     evaluation seeds of ``cfg.seed``; writes ``eval_log.csv.gz``, ``episode_metrics.csv`` and, last,
     ``metrics.csv``. The env's reward is ``cfg.reward`` whatever the algo trains on (R measures it)."""
-    env = make_env(cfg, reward=cfg.reward, duration=float(cfg.budget.eval.duration))
     seeds = episode_seeds("eval", int(cfg.seed), int(cfg.budget.eval.episodes))
-    policy = TrafficPolicy(planner.eval(), cfg.model, mode="greedy")
-    log_df = run_episodes(env, policy, seeds)
+    log_df = play_evaluation(cfg, planner.eval(), seeds, workers=process_workers(cfg))
     atomic_write(run_dir / "eval_log.csv.gz", lambda p: log_df.to_csv(p, index=False, compression="gzip"))
     write_episode_metrics(run_dir, log_df, cfg)
     if is_mix(cfg.env):

@@ -39,7 +39,7 @@ from enum import IntEnum
 import torch
 from tensordict import TensorDict
 
-from forsim.scene import AgentFeature, Scene, lane_distance
+from forsim.scene import AgentFeature, Scene, lane_distance, trim_lanes
 
 __all__ = [
     "AgentInput",
@@ -280,12 +280,16 @@ def featurize(scene: Scene, center: torch.Tensor, cfg_model) -> TensorDict:
     if scene.agent_route is not None:  # the centre's route lanes [B, R]
         R_route = scene.agent_route.shape[-1]
         route = scene.agent_route.expand(*S, N, R_route).reshape(-1, N, R_route)[torch.arange(B), center]
-    maps = [map_field(scene.lanes, 3), map_field(scene.lane_point_valid, 2)] + [
+    # Lanes no state of the batch has, and points past every lane's last valid one, change no output:
+    # they are cut (a highway Scene padded to a junction's shape, env=mix, then costs what it does alone).
+    scene = trim_lanes(scene)
+    pv = scene.lane_point_valid
+    maps = [map_field(scene.lanes, 3), map_field(pv, 2)] + [
         map_field(x, 1) for x in (scene.lane_valid, scene.lane_s0, scene.lane_length, scene.lane_left,
                                   scene.lane_right, scene.lane_successor)] + [map_field(scene.lane_branches, 2)] + [
         map_field(x, 1) for x in (scene.lane_width, scene.lane_speed_limit)]
     # Blocks of whole maps with all their rows, or of rows of one map when it alone is too many.
-    rows = max(1, BLOCK_ELEMENTS // scene.lane_point_valid.shape[-2:].numel())
+    rows = max(1, BLOCK_ELEMENTS // pv.shape[-2:].numel())
     if Gi <= rows:
         per = rows // max(Gi, 1)
         blocks = [(m, min(m + per, Bo), m * Gi, min(m + per, Bo) * Gi) for m in range(0, Bo, per)]

@@ -128,6 +128,13 @@ def batch(logs: TensorDict, pairs: torch.Tensor, cfg_model) -> TensorDict:
                       batch_size=[len(a)])
 
 
+def batches(logs: TensorDict, pairs: torch.Tensor, cfg_model, chunk: int = 2048) -> TensorDict:
+    """:func:`batch` of all ``pairs``, ``chunk`` at a time (featurizing bounds its own memory): computed
+    once, then indexed every epoch, since the features of a pair never change."""
+    parts = [batch(logs, c, cfg_model) for c in pairs.split(chunk)]
+    return torch.cat(parts) if parts else batch(logs, pairs, cfg_model)
+
+
 def fit_lon_accel(target: torch.Tensor, speed: torch.Tensor, n_lon: int, dt: float, lo: float = -4.0,
                   hi: float = 2.0, step: float = 0.05, min_separation: float = 0.4, iters: int = 20) -> torch.Tensor:
     """The longitudinal modes' anchor accelerations [m/s^2], ``[n_lon]`` ascending, chosen on a grid
@@ -268,11 +275,12 @@ def train(cfg: DictConfig, logs: TensorDict, log_dir: Path | None = None, progre
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=float(p.get("lr", 1e-3)),
                                                 total_steps=int(p.epochs) * steps_per_epoch)
     best, best_state, bad, step = math.inf, None, 0, 0
+    train_data, val_data = batches(logs, train_pairs, m), batches(logs, val_pairs, m)
     bar = tqdm(range(int(p.epochs)), desc="pre-training", unit="epoch", disable=not progress)
     for epoch in bar:
         planner.train(), predictor.train()
-        for chunk in train_pairs[torch.randperm(len(train_pairs), generator=g)].split(int(p.batch_size)):
-            terms = losses(planner, predictor, batch(logs, chunk, m), dt)
+        for chunk in torch.randperm(len(train_pairs), generator=g).split(int(p.batch_size)):
+            terms = losses(planner, predictor, train_data[chunk], dt)
             opt.zero_grad(set_to_none=True)
             terms["loss"].backward()
             torch.nn.utils.clip_grad_norm_(params, float(p.get("max_grad_norm", 1.0)))
@@ -281,7 +289,7 @@ def train(cfg: DictConfig, logs: TensorDict, log_dir: Path | None = None, progre
             if logger is not None and step % 10 == 0:
                 for k, v in terms.items():
                     logger.log_scalar(f"train/{k}", v.item(), step=step)
-        val = validation_loss(planner, predictor, logs, val_pairs, m, dt)
+        val = validation_loss(planner, predictor, logs, val_pairs, m, dt, data=val_data)
         if logger is not None:
             logger.log_scalar("val/loss", val, step=step)
             logger.log_scalar("epoch", epoch, step=step)
@@ -305,11 +313,14 @@ def train(cfg: DictConfig, logs: TensorDict, log_dir: Path | None = None, progre
 
 
 @torch.inference_mode()
-def validation_loss(planner, predictor, logs, pairs, cfg_model, dt, batch_size: int = 512) -> float:
+def validation_loss(planner, predictor, logs, pairs, cfg_model, dt, batch_size: int = 512,
+                    data: TensorDict | None = None) -> float:
+    """The mean loss over ``pairs`` (``data``: their :func:`batches`, if already computed)."""
     planner.eval(), predictor.eval()
+    data = batches(logs, pairs, cfg_model) if data is None else data
     total = 0.0
-    for chunk in pairs.split(batch_size):
-        total += losses(planner, predictor, batch(logs, chunk, cfg_model), dt)["loss"].item() * len(chunk)
+    for rows in torch.arange(len(pairs)).split(batch_size):
+        total += losses(planner, predictor, data[rows], dt)["loss"].item() * len(rows)
     return total / len(pairs)
 
 

@@ -448,6 +448,32 @@ MAP_FIELDS = ("lanes", "lane_point_valid", "lane_valid", "lane_width", "lane_spe
               "lane_successor", "lane_branches", "lane_s0", "lane_length")
 
 
+def used_span(lane_valid: torch.Tensor, point_valid: torch.Tensor) -> tuple[int, int]:
+    """``(L', P')``: one past the last lane valid in any map of the batch, and one past the last point
+    valid on any lane (at least 1 each)."""
+    lanes = lane_valid.reshape(-1, lane_valid.shape[-1]).any(0).nonzero()
+    points = point_valid.reshape(-1, point_valid.shape[-1]).any(0).nonzero()
+    return (int(lanes.max()) + 1 if len(lanes) else 1), (int(points.max()) + 1 if len(points) else 1)
+
+
+def trim_lanes(scene: Scene) -> Scene:
+    """``scene`` without the lanes no state of it has and the points past every lane's last valid one:
+    the same answers from every lane query and feature (padding is never valid, and lane indices are
+    kept), at the cost of what is used. A Scene padded to a larger shape (``env=mix`` pads every scenario
+    to the largest) then costs what it does alone."""
+    L, P = scene.lane_point_valid.shape[-2:]
+    Lk, Pk = used_span(scene.lane_valid, scene.lane_point_valid)
+    Pk = min(P, max(Pk, 2))  # a polyline needs one segment, even an invalid one
+    if (Lk, Pk) == (L, P):
+        return scene
+    fields = {f.name: getattr(scene, f.name) for f in dataclasses.fields(Scene)}
+    for name in MAP_FIELDS:
+        x = fields[name]
+        fields[name] = (x[..., :Lk, :Pk, :] if name == "lanes" else x[..., :Lk, :Pk] if name == "lane_point_valid"
+                        else x[..., :Lk, :] if name == "lane_branches" else x[..., :Lk])
+    return Scene(**fields, batch_size=scene.batch_size)
+
+
 # Cheaper lane sets with the same closest-lane answers, for the forward simulation's many lane queries.
 
 

@@ -16,8 +16,11 @@
 
 Commands::
 
-    python -m forsim.viz paradigms [--state S --agent A] [--out F.png] [hydra overrides]
-    python -m forsim.viz gif [--run RUN_DIR] [--seed N] [--out F.gif] [hydra overrides]
+    python -m forsim.viz paradigms [--state S --agent A] [--scenario NAME] [--out F.png] [hydra overrides]
+    python -m forsim.viz gif [--run RUN_DIR] [--seed N | --scenario NAME] [--out F.gif] [hydra overrides]
+
+Under ``env=mix``, ``--scenario roundabout`` draws a state of the roundabout's logged episodes (``--state``
+then indexes those) and plays the first evaluation episode whose seed draws the roundabout.
     python -m forsim.viz curves RUN_DIR
 
 ``paradigms`` takes a real state from the driving logs (``forsim.demos``) and the cached pre-trained
@@ -402,14 +405,51 @@ def pick_states(logs, cfg, planner, radius: float = 40.0, pool: int = 12) -> tup
     return s_idx[pick], a_idx[pick]
 
 
+def scenario_logs(logs, cfg, scenario: str):
+    """The driving-log steps of ``scenario``'s episodes: under ``env=mix`` those whose seed draws it
+    (``forsim.envs.mix.scenario_of``); otherwise all of them, if it is the env's own scenario."""
+    from forsim.envs.mix import is_mix, scenario_of, weights_of
+
+    if not is_mix(cfg.env):
+        if scenario != cfg.env.name:
+            raise ValueError(f"--scenario {scenario}: env={cfg.env.name} has no other scenario (use env=mix)")
+        return logs
+    probabilities = weights_of(cfg.env)
+    if scenario not in probabilities:
+        raise ValueError(f"--scenario {scenario}: not drawn by env=mix (its scenarios: {', '.join(probabilities)})")
+    keep = torch.tensor([scenario_of(int(s), probabilities) == scenario for s in logs["seed"].tolist()])
+    return logs[keep]
+
+
+def first_seed_of(cfg, scenario: str, search: int = 1000) -> int:
+    """The first evaluation seed of ``cfg.seed`` whose episode plays ``scenario`` (under ``env=mix``)."""
+    from forsim.demos import episode_seeds
+    from forsim.envs.mix import is_mix, scenario_of, weights_of
+
+    seeds = episode_seeds("eval", int(cfg.seed), search)
+    if not is_mix(cfg.env):
+        if scenario != cfg.env.name:
+            raise ValueError(f"--scenario {scenario}: env={cfg.env.name} has no other scenario (use env=mix)")
+        return seeds[0]
+    probabilities = weights_of(cfg.env)
+    found = [s for s in seeds if scenario_of(s, probabilities) == scenario]
+    if not found:
+        raise ValueError(f"--scenario {scenario}: no evaluation seed of env=mix draws it ({', '.join(probabilities)})")
+    return found[0]
+
+
 def paradigms_command(cfg, out: str | Path, state: int | None = None, agent: int | None = None,
-                      pairs: Sequence[tuple[str, str]] = DEFAULT_PAIRS, pool: int = 12) -> Path:
-    """The ``paradigms`` command: pick a real state (or take ``state``/``agent``), draw ``plot_paradigms``."""
+                      pairs: Sequence[tuple[str, str]] = DEFAULT_PAIRS, pool: int = 12,
+                      scenario: str | None = None) -> Path:
+    """The ``paradigms`` command: pick a real state (or take ``state``/``agent``; with ``scenario``, among
+    that scenario's steps of the logs), draw ``plot_paradigms``."""
     from forsim.demos import load_or_build_demos
     from forsim.pretrain import load_or_pretrain
 
     logs = load_or_build_demos(cfg)
     pre = load_or_pretrain(cfg, logs)
+    if scenario is not None:
+        logs = scenario_logs(logs, cfg, scenario)
     note = None
     if state is None:
         s_idx, a_idx = pick_states(logs, cfg, pre.planner, pool=pool)
@@ -546,11 +586,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--pairs", default="max_likelihood+stepwise,aligned+stepwise",
                    help="comma-separated centre+others paradigm pairs")
     p.add_argument("--pool", type=int, default=12, help="states scored when --state is not given")
+    p.add_argument("--scenario", default=None, help="under env=mix: a state of this scenario (e.g. roundabout)")
     p.add_argument("--out", default="paradigms.png")
     p.add_argument("overrides", nargs="*", help="hydra overrides of forsim's config (budget=..., cache_dir=...)")
     g = sub.add_parser("gif", help="an evaluation episode as a GIF")
     g.add_argument("--run", default=None, help="run folder: its config and fine-tuned planner")
     g.add_argument("--seed", type=int, default=None, help="highway-env seed (default: the first evaluation seed)")
+    g.add_argument("--scenario", default=None, help="under env=mix: the first evaluation seed of this scenario")
     g.add_argument("--duration", type=float, default=None)
     g.add_argument("--every", type=int, default=1, help="keep every n-th 10 Hz frame")
     g.add_argument("--out", default="episode.gif")
@@ -563,12 +605,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "paradigms":
         cfg = _compose(args.overrides)
         pairs = [tuple(x.split("+")) for x in args.pairs.split(",")]
-        path = paradigms_command(cfg, args.out, args.state, args.agent, pairs, args.pool)
+        path = paradigms_command(cfg, args.out, args.state, args.agent, pairs, args.pool, args.scenario)
     elif args.command == "gif":
         from forsim.demos import episode_seeds
 
         cfg = _compose(args.overrides, args.run)
         seed = args.seed if args.seed is not None else episode_seeds("eval", int(cfg.seed), 1)[0]
+        if args.scenario is not None and args.seed is None:
+            seed = first_seed_of(cfg, args.scenario)
         path = save_episode_gif(cfg, _planner_of_run(cfg, args.run), args.out, seed, args.duration, args.every)
     else:
         path = plot_training_curves(args.run)

@@ -4,7 +4,7 @@
 # row, RIFT's also Table II's Trajectory Tracking*) x seeds 0, 1, 2, in one folder: python -m forsim.tables outputs/sweeps/all.
 #   python -m forsim.run -m sweep=all [hydra.launcher.n_jobs=2]
 threads: 1              # one torch thread per job: parallel jobs share the cores
-workers: 1              # and one process builds a seed's driving logs
+workers: 1              # and one process plays a job's driving logs and evaluation
 defaults:
   - override /env: mix   # the scenario mix, as the paper's tables are over a town's routes (env=highway: one road)
   - override /hydra/launcher: joblib

@@ -5,7 +5,7 @@
 # Its Trajectory Tracking* and Trajectory-Aligned rows are the rift and forsim presets of Table I.
 #   python -m forsim.run -m sweep=center [hydra.launcher.n_jobs=2]   (joblib's default: one job per core)
 threads: 1              # one torch thread per job: parallel jobs share the cores
-workers: 1              # and one process builds a seed's driving logs
+workers: 1              # and one process plays a job's driving logs and evaluation
 defaults:
   - override /env: mix   # the scenario mix, as the paper's tables are over a town's routes (env=highway: one road)
   - override /hydra/launcher: joblib

@@ -3,7 +3,7 @@
 #   python -m forsim.run -m sweep=main [hydra.launcher.n_jobs=2]   (local, joblib; default one job per core)
 #   python -m forsim.run -m sweep=main hydra/launcher=submitit_slurm ...      (SLURM, needs [cluster])
 threads: 1              # one torch thread per job: parallel jobs share the cores
-workers: 1              # and one process builds a seed's driving logs
+workers: 1              # and one process plays a job's driving logs and evaluation
 defaults:
   - override /env: mix   # the scenario mix, as the paper's tables are over a town's routes (env=highway: one road)
   - override /hydra/launcher: joblib

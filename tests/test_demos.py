@@ -145,3 +145,13 @@ def test_load_validates_shapes(built, tmp_path):
     with pytest.raises(demos.CorruptCacheError, match="future"):
         demos.load_demos(path, key)
     assert not (logs[:2] == logs[2:4]).all()
+
+
+def test_logs_built_in_worker_processes_are_the_serial_logs():
+    # Each episode depends on its seed alone: the processes change how fast, not what, and keep the order.
+    cfg = compose(["env=mix", "budget=tiny"])
+    seeds = episode_seeds("train", 0, 4)
+    serial = demos.build_demos(cfg.env, seeds, 3.0, 10, progress=False, domain=cfg.demos, workers=1)
+    parallel = demos.build_demos(cfg.env, seeds, 3.0, 10, progress=False, domain=cfg.demos, workers=2)
+    assert serial.batch_size == parallel.batch_size and bool((serial == parallel).all())
+    assert serial["episode"].unique().tolist() == [0, 1, 2, 3]

@@ -288,3 +288,34 @@ def test_blocked_featurize_matches_whole(block, monkeypatch):
     assert_same(featurize(grid, pairs, CFG), whole)
     assert_same(featurize(shared, pairs, CFG), whole)  # map [3, 1]: 4 rows per map, split within a map
     assert featurize(grid[:0, :0], pairs[:0, :0], CFG)["refs"].shape == (0, 0, CFG.n_ref, CFG.ref_points, 4)
+
+
+def test_lanes_and_points_padded_invalid_change_no_feature():
+    # env=mix pads every scenario's lanes to one shape: a padded Scene featurizes exactly as the unpadded one
+    # (featurize cuts what no state uses, so the padding costs nothing either).
+    from forsim.config import compose
+    from forsim.envs.world import World
+    from forsim.scene import MAP_FIELDS
+
+    cfg = compose(["env=merge"])
+    world = World(cfg.env, seed=3)
+    for _ in range(20):
+        world.step_frame()
+    scene = world.scene()
+    L, P = scene.lanes.shape[-3:-1]
+    pad_l, pad_p = 16, 40
+
+    def padded(x: torch.Tensor, name: str) -> torch.Tensor:
+        fill = -1 if x.dtype == torch.int64 else 0
+        if name in ("lanes", "lane_point_valid"):
+            x = torch.cat([x, x.new_full((L, pad_p, *x.shape[2:]), fill)], 1)
+        return torch.cat([x, x.new_full((pad_l, *x.shape[1:]), fill)], 0)
+
+    big = scene.clone()
+    for name in MAP_FIELDS:
+        setattr(big, name, padded(getattr(scene, name), name))
+    assert big.lanes.shape == (L + pad_l, P + pad_p, 2)
+    center = torch.arange(int(scene.agent_valid[:, -1].sum()))
+    a, b = featurize(scene, center, cfg.model), featurize(big, center, cfg.model)
+    for key in a.keys():
+        assert torch.equal(a[key], b[key]), key

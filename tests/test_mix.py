@@ -201,3 +201,22 @@ def _to_world(xy: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
     """Points ``[Q, 2]`` in the frame at ``origin (x, y, yaw)`` -> world frame."""
     c, s = torch.cos(origin[2]), torch.sin(origin[2])
     return torch.stack([origin[0] + c * xy[:, 0] - s * xy[:, 1], origin[1] + s * xy[:, 0] + c * xy[:, 1]], -1)
+
+
+def test_the_figures_find_a_scenarios_states_and_episodes(mix_cfg):
+    from tensordict import TensorDict
+
+    from forsim.demos import episode_seeds
+    from forsim.viz import first_seed_of, scenario_logs
+
+    p = weights_of(mix_cfg.env)
+    seed = first_seed_of(mix_cfg, "intersection")
+    earlier = [s for s in episode_seeds("eval", 0, 1000) if s < seed]
+    assert scenario_of(seed, p) == "intersection" and all(scenario_of(s, p) != "intersection" for s in earlier)
+    logs = TensorDict(seed=torch.arange(40), batch_size=[40])
+    kept = scenario_logs(logs, mix_cfg, "roundabout")["seed"].tolist()
+    assert kept == [s for s in range(40) if scenario_of(s, p) == "roundabout"] and kept
+    with pytest.raises(ValueError, match="not drawn by env=mix"):
+        scenario_logs(logs, compose(["env=mix", "env.mix.roundabout=0"]), "roundabout")
+    with pytest.raises(ValueError, match="env=highway has no other scenario"):
+        first_seed_of(compose(["env=highway"]), "roundabout")
