@@ -26,7 +26,7 @@ cache_dir: ${oc.env:FORSIM_CACHE,outputs/cache}
 # Torch intra-op threads; null leaves torch's default.
 threads: null
 # Processes that play the driving logs' and the evaluation's episodes (the same results for any number);
-# null: one per core.
+# null: one per core. At most one per 8 episodes (forsim.demos.EPISODES_PER_WORKER): a process takes seconds to start.
 workers: null
 # A pre-trained checkpoint (forsim.pretrain) to use instead of the cached/pre-trained one.
 pretrain_checkpoint: null

@@ -256,11 +256,15 @@ def load_demos(path: Path, key: dict) -> TensorDict:
     )
 
 
-def process_workers(cfg: Any) -> int:
-    """The processes that play the driving logs' and the evaluation's episodes: ``cfg.workers``, or one
-    per core (null)."""
+EPISODES_PER_WORKER = 8  # a worker process starts in seconds (torch, highway-env): worth it from this many episodes
+
+
+def process_workers(cfg: Any, episodes: int) -> int:
+    """The processes that play ``episodes`` episodes of the driving logs or the evaluation: ``cfg.workers``
+    (null: one per core), but no more than one per ``EPISODES_PER_WORKER`` episodes."""
     workers = cfg.get("workers")
-    return int(workers) if workers is not None else (os.cpu_count() or 1)
+    workers = int(workers) if workers is not None else (os.cpu_count() or 1)
+    return max(1, min(workers, episodes // EPISODES_PER_WORKER))
 
 
 def load_or_build_demos(cfg: Any, progress: bool = True) -> TensorDict:
@@ -275,7 +279,7 @@ def load_or_build_demos(cfg: Any, progress: bool = True) -> TensorDict:
         log.info("building driving logs (demos=%s): %d episodes of %.0f s", key["domain"]["name"], len(seeds),
                  demos["duration"])
         return build_demos(cfg.env, seeds, float(demos["duration"]), key["horizon"], progress=progress,
-                           domain=key["domain"], workers=process_workers(cfg))
+                           domain=key["domain"], workers=process_workers(cfg, len(seeds)))
 
     return cached(
         demos_path(cfg),

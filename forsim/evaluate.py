@@ -164,7 +164,7 @@ def evaluate_stage(cfg: Any, planner, run_dir: Path) -> dict:
     evaluation seeds of ``cfg.seed``; writes ``eval_log.csv.gz``, ``episode_metrics.csv`` and, last,
     ``metrics.csv``. The env's reward is ``cfg.reward`` whatever the algo trains on (R measures it)."""
     seeds = episode_seeds("eval", int(cfg.seed), int(cfg.budget.eval.episodes))
-    log_df = play_evaluation(cfg, planner.eval(), seeds, workers=process_workers(cfg))
+    log_df = play_evaluation(cfg, planner.eval(), seeds, workers=process_workers(cfg, len(seeds)))
     atomic_write(run_dir / "eval_log.csv.gz", lambda p: log_df.to_csv(p, index=False, compression="gzip"))
     write_episode_metrics(run_dir, log_df, cfg)
     if is_mix(cfg.env):

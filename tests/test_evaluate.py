@@ -61,3 +61,15 @@ def test_evaluation_scores_the_runs_reward_model(tiny_pretrained, cache_dir, tmp
     assert len(rewards) > 0
     np.testing.assert_allclose(np.remainder(rewards, 15.0), 0.0, atol=1e-4)
     assert (rewards <= 0).all()
+
+
+def test_evaluation_in_worker_processes_logs_what_one_process_does(tiny_cfg, tiny_pretrained):
+    # Each episode depends on its seed alone: two processes give the same log, in episode order.
+    from forsim.evaluate import play_evaluation
+
+    cfg = _short(tiny_cfg, 3, 2.0)
+    seeds = episode_seeds("eval", int(cfg.seed), 3)
+    one = play_evaluation(cfg, tiny_pretrained.planner.eval(), seeds, workers=1)
+    two = play_evaluation(cfg, tiny_pretrained.planner.eval(), seeds, workers=2)
+    assert one.episode.unique().tolist() == [0, 1, 2]
+    pd.testing.assert_frame_equal(one, two)

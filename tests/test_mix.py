@@ -220,3 +220,20 @@ def test_the_figures_find_a_scenarios_states_and_episodes(mix_cfg):
         scenario_logs(logs, compose(["env=mix", "env.mix.roundabout=0"]), "roundabout")
     with pytest.raises(ValueError, match="env=highway has no other scenario"):
         first_seed_of(compose(["env=highway"]), "roundabout")
+
+
+def test_a_vehicle_handed_back_after_leaving_its_route_plans_it_again(caplog):
+    # The roundabout's vehicles drive highway-env routes to an exit; one driven elsewhere (here: held
+    # still, then steered hard) plans its route again from its own lane once IDM takes it back.
+    world = World(compose(["env=roundabout"]).env, seed=1)
+    v = next(u for u in world.vehicles if u is not world.av and u.route)
+    destination = v.route[-1][1]
+    vid = world._id(v)
+    for _ in range(25):
+        world.step_frame({vid: (0.5, 0.25)})
+    with caplog.at_level("WARNING", logger="highway_env"):
+        world.step_frame()
+        assert tuple(v.route[0]) == tuple(v.lane_index) and v.route[-1][1] in (destination, v.lane_index[1])
+        for _ in range(40):
+            world.step_frame()
+    assert not [r for r in caplog.records if "does not start after" in r.getMessage()]

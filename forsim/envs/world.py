@@ -514,7 +514,8 @@ class World:
 
         ``overrides`` maps vehicle ids to an ``(acceleration, steering)`` control applied in this frame
         instead of the vehicle's IDM/MOBIL decision (whose ``act`` is then skipped). A vehicle handed
-        back to IDM re-targets the lane it is in (its MOBIL target may be stale after being driven).
+        back to IDM re-targets the lane it is in (its MOBIL target may be stale after being driven) and,
+        if it has a route, plans it again from there to the same destination.
         """
         if self.frame is None:
             raise RuntimeError("World.step_frame(): call reset(seed) first")
@@ -526,6 +527,10 @@ class World:
             if control is None:
                 if vid in self._overridden and hasattr(v, "target_lane_index"):
                     v.target_lane_index = v.lane_index
+                    if getattr(v, "route", None):
+                        # Driven off its planned route, it plans again from where it is to its destination
+                        # (a stale route makes highway-env's next_lane warn and fall back to any way on).
+                        v.plan_route_to(v.route[-1][1])
                     # MOBIL's lane-change timer ran on while overridden: restart it so the vehicle
                     # does not reconsider lanes in its very first IDM frame.
                     if hasattr(v, "timer"):
