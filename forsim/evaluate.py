@@ -38,6 +38,7 @@ import numpy as np
 import pandas as pd
 import torch
 from tensordict import TensorDictBase
+from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from forsim.cache import atomic_write
@@ -109,20 +110,22 @@ def run_episodes(env, policy: TrafficPolicy, seeds: list[int], progress: bool = 
                               disable=not progress):
         env.set_seed(int(seed))
         td = env.reset()
-        tick, crashed = 0, set()
+        scenario, tick, crashed = env.world.scenario, 0, set()
         while True:
             td = policy(td)
-            td, next_td = env.step_and_maybe_reset(td)
+            # step, log, then reset what is done (TorchRL's step_and_maybe_reset, in two): the log of an
+            # episode's last step reads its own world (crash flags), not the next episode's.
+            td = env.step(td)
             obs = td["next"]
             ids = env.world.ids()
             crashed |= set(ids[env.world.crashed()].tolist())
-            rows = _new_frames(obs, frames, episode, int(env.episode_seed), env.world.scenario, tick + 1, dt, crashed)
+            rows = _new_frames(obs, frames, episode, int(seed), scenario, tick + 1, dt, crashed)
             rows["reward"] = _step_rewards(rows, td, tick + frames)
             parts.append(rows)
             tick += frames
             if bool(obs["done"].any()):
                 break
-            td = next_td
+            td = env.maybe_reset(step_mdp(td))  # the per-slot dones of freed CBV slots
     return pd.concat(parts, ignore_index=True)
 
 
