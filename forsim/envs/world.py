@@ -124,7 +124,7 @@ class _LaneMap:
     def __init__(self, network, spacing: float, crop_back: float, crop_ahead: float, max_lanes: int,
                  pad_points: int | None = None):
         self.spacing, self.back, self.max_lanes = spacing, crop_back, max_lanes
-        self.points = round((crop_back + crop_ahead) / spacing) + 1
+        self.points = lane_points({"crop_back": crop_back, "crop_ahead": crop_ahead, "lane_spacing": spacing})
         self.pad_points = self.points if pad_points is None else int(pad_points)
         keys = [(f, t, i) for f, tos in network.graph.items() for t, lanes in tos.items() for i in range(len(lanes))]
         self.keys = keys
@@ -388,6 +388,16 @@ class HumanDriver(IDMVehicle):
             self.position = position
 
 
+def _route_ahead(v: Vehicle) -> list[tuple]:
+    """``v``'s planned route (``vehicle.route``) from its current road on, as a new list (highway-env's
+    ``next_lane`` pops from the one it is given); empty without a route, or where the policy drove it off
+    the route (it then follows ``next_lane``'s default). highway-env's vehicles drop roads as they pass them."""
+    route = [tuple(r) for r in (getattr(v, "route", None) or [])]
+    roads = [r[:2] for r in route]
+    road = tuple(v.lane_index[:2])
+    return route[roads.index(road):] if road in roads else []
+
+
 def _road_spec(domain: Mapping, scenario: str) -> Mapping | None:
     """The road draws of ``domain`` (``cfg.demos``) for ``scenario``: ``domain.road[scenario]``; None where
     the domain keeps the world's roads (no ``road``, or a null entry)."""
@@ -630,11 +640,7 @@ class World:
             lane = network.get_lane(index)
             start, _ = lane.local_coordinates(v.position)
             start = -start  # the path's arc length where the current lane begins
-            # The route from the current road on (highway-env's vehicles drop roads as they pass them;
-            # one driven off its route by the policy follows next_lane's default instead).
-            route = [tuple(r) for r in (v.route or [])]
-            roads = [r[:2] for r in route]
-            route = route[roads.index(index[:2]):] if index[:2] in roads else []
+            route = _route_ahead(v)
             speed = max(float(v.speed), min_speed)
             for k, t in enumerate(times):
                 while speed * t - start > lane.length:
@@ -651,14 +657,12 @@ class World:
         ``ROUTE_LANES``): its ``lane_index``, then at each lane's end highway-env's ``next_lane`` with its
         planned route (``vehicle.route``, from its current road on, as ``route_paths`` takes it; without
         one, the route-less rule of ``_LaneMap.successor``). Cached per vehicle, lane and route."""
-        route = [tuple(r) for r in (getattr(v, "route", None) or [])]
+        route = _route_ahead(v)
         key = (self._id(v), tuple(v.lane_index), tuple(route))
         cached = self._routes.get(key)
         if cached is not None:
             return cached
         network, index = self.env.road.network, tuple(v.lane_index)
-        roads = [r[:2] for r in route]
-        route = route[roads.index(index[:2]):] if index[:2] in roads else []
         lanes = [self._map.index[index]]
         while len(lanes) < ROUTE_LANES:
             successor = int(self._map.successor[lanes[-1]])
@@ -744,9 +748,9 @@ class World:
         remap = np.full(len(self._map.keys) + 1, -1, np.int64)  # map lane -> Scene lane; the extra maps -1
         remap[kept] = np.arange(len(kept))
         route = np.full((N, ROUTE_LANES), -1, np.int64)
-        by_id = {self._id(v): v for v in self.env.road.vehicles}
-        for row, vid in enumerate(sel):
-            lanes_ahead = self.route_lanes(by_id[int(vid)])
+        vehicles = self.env.road.vehicles  # ids (hence chosen) are in this order
+        for row, i in enumerate(chosen):
+            lanes_ahead = self.route_lanes(vehicles[int(i)])
             route[row, : len(lanes_ahead)] = remap[lanes_ahead]
         return Scene(
             agents=torch.from_numpy(agents),
