@@ -210,9 +210,10 @@ class _LaneMap:
         clipped = min(max(lon, 0.0), tab[-1])
         return float(np.interp(clipped, tab, self.tab_s_local[lane_index])) + lon - clipped
 
-    def crop(self, position: np.ndarray) -> tuple[dict[str, torch.Tensor], np.ndarray]:
-        """The Scene's lane fields around ``position`` (the AV's), and the kept lanes' indices into
-        ``keys``."""
+    def crop(self, position: np.ndarray) -> tuple[dict[str, torch.Tensor], np.ndarray, np.ndarray]:
+        """The Scene's lane fields around ``position`` (the AV's), the kept lanes' indices into ``keys``,
+        and ``remap [len(keys) + 1]``: each map lane's index in the Scene (-1 if not kept; the last entry
+        maps -1 to -1)."""
         coords = [lane.local_coordinates(position) for lane in self.lanes]
         s_av = np.array([self.arc_length(j, lon) for j, (lon, _) in enumerate(coords)])
         lon = np.array([c[0] for c in coords])
@@ -266,7 +267,7 @@ class _LaneMap:
             lane_s0=torch.from_numpy(s0),
             lane_length=torch.from_numpy(pad(self.length, 0.0, np.float32)),
         )
-        return fields, kept
+        return fields, kept, remap
 
     def _crop_branches(self, kept: np.ndarray, remap: np.ndarray) -> np.ndarray:
         """``[L, MAX_BRANCHES]`` the kept lanes' branches as Scene indices, those in the Scene first."""
@@ -743,10 +744,8 @@ class World:
         cbv_slot[:n] = [cbv_slots.get(int(i), -1) for i in sel]
         agent_id = np.full(N, -1, np.int64)
         agent_id[:n] = sel
-        lanes, kept = self._map.crop(self.av.position)
+        lanes, kept, remap = self._map.crop(self.av.position)
         self.scene_lanes = [self._map.keys[j] for j in kept]
-        remap = np.full(len(self._map.keys) + 1, -1, np.int64)  # map lane -> Scene lane; the extra maps -1
-        remap[kept] = np.arange(len(kept))
         route = np.full((N, ROUTE_LANES), -1, np.int64)
         vehicles = self.env.road.vehicles  # ids (hence chosen) are in this order
         for row, i in enumerate(chosen):
