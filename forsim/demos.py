@@ -164,10 +164,7 @@ def build_demos(
             episodes.append(_episode_logs(world, episode, int(seed), duration, horizon))
             bar.update()
     else:
-        # spawn, not fork: a forked child of a process whose torch thread pool has run can deadlock.
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
-                                 initargs=(env_cfg, duration, horizon, domain)) as pool:
+        with spawn_pool(workers, initializer=_init_worker, initargs=(env_cfg, duration, horizon, domain)) as pool:
             futures = [pool.submit(_worker_episode, episode, int(seed)) for episode, seed in enumerate(seeds)]
             for future in as_completed(futures):
                 future.result()
@@ -257,6 +254,12 @@ def load_demos(path: Path, key: dict) -> TensorDict:
 
 
 EPISODES_PER_WORKER = 8  # a worker process starts in seconds (torch, highway-env): worth it from this many episodes
+
+
+def spawn_pool(workers: int, **kwargs) -> ProcessPoolExecutor:
+    """A pool of ``workers`` processes for episodes (``kwargs``: ``ProcessPoolExecutor``'s). Spawned, not
+    forked: a forked child of a process whose torch thread pool has run can deadlock."""
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), **kwargs)
 
 
 def process_workers(cfg: Any, episodes: int) -> int:

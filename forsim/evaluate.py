@@ -29,8 +29,6 @@ reward: it is dropped with a warning.
 from __future__ import annotations
 
 import logging
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +40,7 @@ from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from forsim.cache import atomic_write
-from forsim.demos import episode_seeds, process_workers
+from forsim.demos import episode_seeds, process_workers, spawn_pool
 from forsim.envs.highway import GROUP, make_env
 from forsim.envs.mix import is_mix
 from forsim.metrics import compute_metrics, episode_metrics, run_identity
@@ -155,8 +153,7 @@ def play_evaluation(cfg: Any, planner, seeds: list[int], workers: int = 1) -> pd
         return _play(plain, planner, seeds, list(range(len(seeds))), progress=True)
     shares = [list(range(len(seeds)))[k::workers] for k in range(workers)]  # interleaved: mixed lengths
     log.info("evaluation: %d episodes in %d processes", len(seeds), workers)
-    # spawn, not fork: a forked child of a process whose torch thread pool has run can deadlock.
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with spawn_pool(workers) as pool:
         parts = list(pool.map(_play_in_worker, [plain] * workers, [planner] * workers,
                               [[seeds[i] for i in share] for share in shares], shares))
     return pd.concat(parts).sort_values("episode", kind="stable").reset_index(drop=True)
