@@ -28,7 +28,10 @@ Keys (``n`` = ``n_cbv`` slots, all per-slot entries under the group ``"agents"``
 Who drives the CBVs (``cbv_control``): ``"policy"`` (the default) as above; ``"idm"`` (``algo=idm``, the
 reference row): the slots are chosen, observed and rewarded exactly as above, but no control override is
 applied, so the world's own IDM/MOBIL drivers keep driving the CBVs and the action is ignored. Their rows
-in the Scene still carry the CBV role and slot, so the metrics measure the same vehicles.
+in the Scene still carry the CBV role and slot, so the metrics measure the same vehicles. ``"direct"``
+(``algo=frea``): the action is ``("agents", "action") [n, 2]`` float32, each slot's ``(acceleration [m/s^2],
+steering [rad])``, clipped to ``control_limits`` and applied unchanged at every frame of the decision step
+(FREA's CARLA agent sets throttle/steer every 0.1 s tick; here the control is held for the decision period).
 
 A per-slot done makes TorchRL's collectors call ``reset`` with ``"_reset"`` False and
 ``("agents", "_reset")`` True; that partial reset leaves the world as it is and returns the current
@@ -60,8 +63,9 @@ from forsim.sim.pid import PIDController
 
 # The env's multi-agent group: every CBV slot's keys live under ("agents", ...) with batch [n_cbv].
 GROUP = "agents"
-# Who drives the CBVs: the traffic policy's trajectories (PID-tracked), or the world's own IDM/MOBIL.
-CBV_CONTROLS = ("policy", "idm")
+# Who drives the CBVs: the traffic policy's trajectories (PID-tracked), the world's own IDM/MOBIL, or the
+# policy's (acceleration, steering) directly.
+CBV_CONTROLS = ("policy", "idm", "direct")
 PATH_STEP = 0.5  # [s] between the points of the route paths that CBV selection compares at junctions
 
 
@@ -92,7 +96,8 @@ def scene_spec(scene: Scene, n_cbv: int) -> Composite:
 def make_env(cfg: Any, reward: Any = None, **kwargs) -> TrafficEnv:
     """``TrafficEnv`` from a composed run config: ``cfg.env`` with ``T = cfg.model.horizon``, the run's seed,
     the reward model ``reward`` (a reward config or ``RewardModel``; default ``cfg.reward``) and who drives
-    the CBVs (``cfg.algo.cbv_control``; an algo that does not say: the policy)."""
+    the CBVs (``cfg.algo.cbv_control``; an algo that does not say: the policy) with, for direct control,
+    ``cfg.algo.control_limits`` (``acceleration`` [m/s^2], ``steering`` [rad])."""
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
@@ -101,6 +106,9 @@ def make_env(cfg: Any, reward: Any = None, **kwargs) -> TrafficEnv:
         reward = instantiate(reward)
     args = {"horizon": int(cfg.model.horizon), "seed": int(cfg.get("seed", 0)), "reward": reward,
             "cbv_control": OmegaConf.select(cfg, "algo.cbv_control", default="policy")}
+    limits = OmegaConf.select(cfg, "algo.control_limits", default=None)
+    if limits is not None:
+        args["control_limits"] = (float(limits.acceleration), float(limits.steering))
     args.update(kwargs)
     return instantiate(cfg.env, **args, _convert_="all")
 
@@ -111,7 +119,8 @@ class TrafficEnv(EnvBase):
     Args (the keys of ``cfg.env``, plus): ``horizon`` T, trajectory points per action;
     ``reward``: the ``forsim.reward.RewardModel`` of the per-slot reward;
     ``seed``: initial seed of the episode-seed generator; ``pid``: a ``PIDController`` (RIFT gains);
-    ``cbv_control``: ``"policy"`` or ``"idm"`` (module docstring); ``cbv_routes``: choose CBVs by
+    ``cbv_control``: ``"policy"``, ``"idm"`` or ``"direct"`` (module docstring); ``control_limits``:
+    ``(acceleration [m/s^2], steering [rad])`` bounds of a direct action; ``cbv_routes``: choose CBVs by
     conflicts along the vehicles' routes too (junctions; ``forsim.envs.cbv``); ``mix``, ``scenarios``:
     ``env=mix``'s weights and scenario configs (``forsim.envs.mix``: each episode's scenario is drawn by its
     seed; ``duration`` None then leaves each scenario its own).
@@ -136,6 +145,7 @@ class TrafficEnv(EnvBase):
         name: str | None = None,
         pid: PIDController | None = None,
         cbv_control: str = "policy",
+        control_limits: tuple[float, float] = (3.0, 0.3),
         cbv_routes: bool = False,
         mix: Mapping | None = None,
         scenarios: Mapping | None = None,
@@ -146,6 +156,7 @@ class TrafficEnv(EnvBase):
         if cbv_control not in CBV_CONTROLS:
             raise ValueError(f"cbv_control={cbv_control!r}: one of {CBV_CONTROLS}")
         self.cbv_control = cbv_control
+        self.control_limits = torch.tensor([float(x) for x in control_limits], dtype=torch.float64)
         self.name = name or scenario
         self.env_cfg = {
             "name": self.name, "scenario": scenario, "dt": dt, "decision_period": decision_period,
@@ -185,9 +196,12 @@ class TrafficEnv(EnvBase):
                 shape=(n,),
             ),
         )
-        self.action_spec = Composite(
-            agents=Composite(action=Unbounded(shape=(n, T, 6), dtype=torch.float32), shape=(n,))
-        )
+        if self.cbv_control == "direct":
+            limits = self.control_limits.float().expand(n, 2)
+            action = Bounded(-limits, limits, shape=(n, 2), dtype=torch.float32)
+        else:
+            action = Unbounded(shape=(n, T, 6), dtype=torch.float32)
+        self.action_spec = Composite(agents=Composite(action=action, shape=(n,)))
         self.reward_spec = Composite(
             agents=Composite(reward=Unbounded(shape=(n, 1), dtype=torch.float32), shape=(n,))
         )
@@ -247,6 +261,9 @@ class TrafficEnv(EnvBase):
                 states.append(state)
                 if self.cbv_control == "policy":
                     acc, steer, ctrl = self.pid(state, plan, frame, ctrl, self.dt)
+                elif self.cbv_control == "direct":
+                    acc, steer = torch.maximum(torch.minimum(plan, self.control_limits), -self.control_limits).unbind(-1)
+                if self.cbv_control != "idm":
                     world.step_frame(dict(zip(slots[active].tolist(), zip(acc.tolist(), steer.tolist(), strict=True),
                                               strict=True)))
                 else:
