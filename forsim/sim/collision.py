@@ -122,3 +122,101 @@ def pairwise_collisions(boxes: torch.Tensor, valid: torch.Tensor | None = None) 
 def collides_with_any(boxes: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
     """``[..., N, 5]`` boxes -> ``[..., N]`` bool: the box overlaps at least one other valid box."""
     return pairwise_collisions(boxes, valid).any(dim=-1)
+
+
+def _interval_distance(min_a: torch.Tensor, max_a: torch.Tensor, min_b: torch.Tensor, max_b: torch.Tensor) -> torch.Tensor:
+    """highway-env's ``utils.interval_distance``: ``min_b - max_a`` if ``min_a < min_b`` else ``min_a - max_b``."""
+    return torch.where(min_a < min_b, min_b - max_a, min_a - max_b)
+
+
+def sat_collisions(
+    boxes: torch.Tensor,
+    displacement: torch.Tensor,
+    reach: torch.Tensor,
+    valid: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """highway-env's collision step, ``Road.step``'s ``vehicle.handle_collisions(other, dt)`` for every pair
+    ``i < j`` of a set of vehicles in order, batched.
+
+    Per pair (``a`` = box ``i``, ``b`` = box ``j``), as ``RoadObject._is_colliding`` and
+    ``utils.are_polygons_intersecting``:
+
+    1. skip it if the centres are further apart than half the two diagonals plus ``reach[i]`` (``a``'s
+       ``speed * dt``);
+    2. on each of the 8 edge normals (``a``'s then ``b``'s, in polygon order), the projections' interval
+       distance now (``intersecting`` if none is positive) and with ``a``'s interval stretched by the
+       relative displacement (``will_intersect`` likewise);
+    3. the translation: the first normal of least ``|distance|`` (stretched), pointing from ``b`` to ``a``,
+       times that distance.
+
+    ``intersecting`` crashes both. ``will_intersect`` gives ``a`` the impact ``+translation / 2`` and ``b``
+    ``-translation / 2`` (applied in the next ``Vehicle.step``, which then marks them crashed); a vehicle in
+    several such pairs keeps the last pair's, in highway-env's loop order.
+
+    Args:
+        boxes: ``[..., N, 5]``; displacement: ``[..., N, 2]`` each vehicle's ``velocity * dt`` [m];
+        reach: ``[..., N]`` ``speed * dt`` [m]; valid: ``[..., N]`` bool.
+    Returns:
+        ``(hit [..., N] bool, impact [..., N, 2], has_impact [..., N] bool)``.
+    """
+    batch, n = boxes.shape[:-2], boxes.shape[-2]
+    boxes, displacement = boxes.reshape(-1, n, 5), displacement.reshape(-1, n, 2)
+    reach, valid = reach.reshape(-1, n), valid.reshape(-1, n)
+    centre = boxes[..., :2]
+    diagonal = torch.hypot(boxes[..., BOX_LENGTH], boxes[..., BOX_WIDTH])
+    distance = (centre.unsqueeze(-3) - centre.unsqueeze(-2)).norm(dim=-1)  # [B, i, j]
+    near = distance <= (diagonal.unsqueeze(-1) + diagonal.unsqueeze(-2)) / 2 + reach.unsqueeze(-1)
+    upper = torch.ones(n, n, dtype=torch.bool, device=boxes.device).triu(1)
+    w, i, j = (near & upper & valid.unsqueeze(-1) & valid.unsqueeze(-2)).nonzero(as_tuple=True)
+    # Only the pairs close enough to collide (few): [P, ...]
+    intersecting, will, translation = _sat_pairs(boxes[w, i], boxes[w, j], displacement[w, i] - displacement[w, j])
+
+    shape = (boxes.shape[0], n, n)
+    hit = torch.zeros(shape, dtype=torch.bool, device=boxes.device)
+    hit[w, i, j] = intersecting
+    hit = (hit | hit.transpose(-1, -2)).any(-1)
+    # Each vehicle keeps the impact of the last pair in loop order (i ascending, then j) that gives it one.
+    order = torch.where(will, i * n + j, -1)
+    last = torch.full((boxes.shape[0], n), -1, dtype=torch.int64, device=boxes.device)
+    flat = last.view(-1)
+    flat.scatter_reduce_(0, w * n + i, order, reduce="amax")
+    flat.scatter_reduce_(0, w * n + j, order, reduce="amax")
+    impact = torch.zeros(boxes.shape[0], n, 2, dtype=boxes.dtype, device=boxes.device)
+    for vehicle, sign in ((i, 0.5), (j, -0.5)):
+        mine = will & (flat[w * n + vehicle] == order)
+        impact[w[mine], vehicle[mine]] = sign * translation[mine]
+    has_impact = last >= 0
+    return hit.reshape(batch + (n,)), impact.reshape(batch + (n, 2)), has_impact.reshape(batch + (n,))
+
+
+def _sat_pairs(a: torch.Tensor, b: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``utils.are_polygons_intersecting`` for pairs of boxes ``a, b [P, 5]`` and ``a``'s displacement relative
+    to ``b`` ``[P, 2]``: ``(intersecting [P], will_intersect [P], translation [P, 2])`` (steps 2-3 above)."""
+
+    def normals(box):  # RoadObject.polygon's edge normals, in order
+        c, s = torch.cos(box[:, BOX_YAW]), torch.sin(box[:, BOX_YAW])
+        long, lat = torch.stack((c, s), -1), torch.stack((-s, c), -1)
+        return [-long, lat, long, -lat]
+
+    def extent(box, normal):  # half the projection of a box on unit axes [P, 8, 2]
+        c, s = torch.cos(box[:, BOX_YAW, None]), torch.sin(box[:, BOX_YAW, None])
+        along = (normal[..., 0] * c + normal[..., 1] * s).abs()
+        across = (-normal[..., 0] * s + normal[..., 1] * c).abs()
+        return 0.5 * box[:, BOX_LENGTH, None] * along + 0.5 * box[:, BOX_WIDTH, None] * across
+
+    axes = torch.stack(normals(a) + normals(b), 1)  # [P, 8, 2]
+    ca = (a[:, None, :2] * axes).sum(-1)
+    cb = (b[:, None, :2] * axes).sum(-1)
+    ha, hb = extent(a, axes), extent(b, axes)
+    min_a, max_a, min_b, max_b = ca - ha, ca + ha, cb - hb, cb + hb
+    intersecting = (_interval_distance(min_a, max_a, min_b, max_b) <= 0).all(-1)
+    push = (axes * relative[:, None]).sum(-1)
+    min_a = torch.where(push < 0, min_a + push, min_a)
+    max_a = torch.where(push < 0, max_a, max_a + push)
+    distance = _interval_distance(min_a, max_a, min_b, max_b)
+    will = (distance <= 0).all(-1)
+    least = distance.abs().argmin(-1)  # the first of equals, as highway-env's strict "<"
+    axis = axes[torch.arange(len(least), device=a.device), least]
+    towards_a = ((a[:, :2] - b[:, :2]) * axis).sum(-1, keepdim=True) > 0
+    translation = distance.abs().gather(-1, least[:, None]) * torch.where(towards_a, axis, -axis)
+    return intersecting, will, translation

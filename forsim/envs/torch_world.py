@@ -1,0 +1,408 @@
+"""The real domain in batched torch (``world=torch``): ``E`` highway-env worlds stepped as one tensor program.
+
+``TorchWorld`` keeps the interface of :class:`forsim.envs.world.World`, batched: ``reset(seeds, envs)``,
+``step_frame(acc, steer, override)`` and ``scene(cbv)`` returning a ``Scene`` with batch ``[E]``. Every vehicle
+(the AV and the background) is highway-env's ``IDMVehicle`` in :mod:`forsim.sim.traffic` (IDM + MOBIL + the
+lateral controller, on the kinematic bicycle shared with the virtual world); the CBVs may be overridden by an
+``(acceleration, steering)`` control per frame, as ``World.step_frame``'s ``overrides``.
+
+Covered scenarios: ``highway`` (highway-env's ``highway-v0``: ``RoadNetwork.straight_road_network``, straight
+lanes of 10 km with speed limit 30 m/s). The merge's ramp is a ``SineLane`` and the junctions need
+highway-env's priorities and routes: ``world=torch`` with those is a config error (:func:`check_covered`).
+
+Spawning (:func:`spawn_highway`) replays ``HighwayEnv._create_vehicles`` with the same random generator
+highway-env seeds in ``reset(seed)`` (``gymnasium.utils.seeding.np_random``), draw for draw: the AV by
+``Vehicle.create_random(speed=25, lane_id=initial_lane_id, spacing=ego_spacing)``, then ``vehicles_count``
+vehicles by ``IDMVehicle.create_random(spacing=1 / vehicles_density)`` and ``randomize_behavior`` (the IDM
+exponent). The same seed therefore gives the same initial state as highway-env's (tested). Draws are per
+episode on the host (a few hundred numbers); the frames run on ``device``.
+
+Vehicle slot ``n`` of a world is the vehicle's id (0 is the AV, then highway-env's ``road.vehicles`` order),
+as ``World``'s ids. The Scene export follows ``World.scene`` field by field (agent choice and order, history,
+the lane crop), so a policy sees the same Scene from either world (tested on imported states).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium.utils import seeding
+
+from forsim.config import to_plain
+from forsim.scene import MAX_BRANCHES, N_AGENT_FEATURES, ROLE_AV, ROLE_BACKGROUND, ROLE_CBV, ROLE_PAD, ROUTE_LANES, \
+    AgentFeature, Scene
+from forsim.sim.bicycle import VEHICLE_LENGTH, VEHICLE_WIDTH
+from forsim.sim.road import Road, lane_distance, lane_frame, on_lane, take_lanes
+from forsim.sim.traffic import DEFAULT_DRIVER, DELTA_RANGE, DRIVER_FIELDS, Traffic, advance, decide
+
+# The scenarios the batched world models (cfg.env.name); the others stay with highway-env.
+COVERED = ("highway",)
+# highway-env's highway-v0 road: RoadNetwork.straight_road_network(lanes_count, speed_limit=30)
+LANE_LENGTH = 10000.0  # [m] straight_road_network's default length
+LANE_WIDTH = 4.0  # [m] StraightLane.DEFAULT_WIDTH
+SPEED_LIMIT = 30.0  # [m/s] HighwayEnv._create_road's speed_limit
+EGO_SPEED = 25.0  # [m/s] HighwayEnv._create_vehicles spawns the ego at this speed
+EGO_TARGET_SPEED = 25.0  # [m/s] MDPVehicle's nearest target speed (DEFAULT_TARGET_SPEEDS 20, 25, 30) to 25
+SPAWN_SPEED_RANGE = (0.7, 0.8)  # Vehicle.create_random: speed uniform in this range times the speed limit
+LANE_CHANGE_DELAY = 1.0  # [s] IDMVehicle.LANE_CHANGE_DELAY: the timer starts at (x + y) pi mod this
+
+
+def check_covered(scenario: str) -> None:
+    """Raise ``ValueError`` naming the fix when the batched world does not model ``scenario``."""
+    if scenario not in COVERED:
+        raise ValueError(f"world=torch models the scenarios {list(COVERED)}, not env={scenario!r} (its lanes or "
+                         f"junction rules stay with highway-env): use world=highway_env for it")
+
+
+def highway_road(lanes: int, slots: int, dtype: torch.dtype, device) -> dict[str, np.ndarray]:
+    """highway-v0's road with ``lanes`` lanes as the fields of a one-world :class:`Road`, padded to ``slots``."""
+    out = {"start": np.zeros((slots, 2)), "direction": np.tile([1.0, 0.0], (slots, 1)),
+           "length": np.zeros(slots), "width": np.zeros(slots), "speed_limit": np.zeros(slots)}
+    out.update({k: np.full(slots, -1) for k in ("left", "right", "successor", "edge")})
+    out["valid"] = np.arange(slots) < lanes
+    for i in range(lanes):
+        out["start"][i] = (0.0, i * LANE_WIDTH)
+        out["length"][i], out["width"][i], out["speed_limit"][i] = LANE_LENGTH, LANE_WIDTH, SPEED_LIMIT
+        out["left"][i] = i - 1 if i > 0 else -1
+        out["right"][i] = i + 1 if i + 1 < lanes else -1
+        out["edge"][i] = 0
+    return out
+
+
+def spawn_highway(seed: int, config: Mapping, capacity: int) -> dict[str, np.ndarray]:
+    """``HighwayEnv._create_vehicles`` for highway-env seed ``seed`` (module docstring), as arrays ``[capacity]``.
+
+    ``config``: highway-env keys ``lanes_count``, ``vehicles_count``, ``vehicles_density``, ``initial_lane_id``,
+    ``ego_spacing``. Returns ``x, y, yaw, speed, lane, target_speed, timer, delta`` and ``alive``.
+    """
+    rng, _ = seeding.np_random(int(seed))
+    lanes, count = int(config["lanes_count"]), int(config["vehicles_count"])
+    if count + 1 > capacity:
+        raise ValueError(f"{count} vehicles and the AV do not fit the world's {capacity} vehicle slots")
+    froms, tos = ["0"], ["1"]  # straight_road_network's nodes: the draws below choose among them as highway-env
+    x_max = None
+    out = {k: np.zeros(capacity) for k in ("x", "y", "yaw", "speed", "target_speed", "timer")}
+    out["lane"] = np.zeros(capacity, np.int64)
+    out["delta"] = np.full(capacity, DEFAULT_DRIVER["delta"])
+    out["alive"] = np.zeros(capacity, bool)
+    for n in range(count + 1):
+        ego = n == 0
+        rng.choice(froms)
+        rng.choice(tos)
+        lane_id = config.get("initial_lane_id") if ego else None
+        lane = int(rng.choice(lanes)) if lane_id is None else int(lane_id)
+        speed = EGO_SPEED if ego else rng.uniform(SPAWN_SPEED_RANGE[0] * SPEED_LIMIT, SPAWN_SPEED_RANGE[1] * SPEED_LIMIT)
+        spacing = float(config["ego_spacing"]) if ego else 1.0 / float(config["vehicles_density"])
+        offset = spacing * (12 + 1.0 * speed) * np.exp(-5 / 40 * lanes)
+        x0 = 3 * offset if x_max is None else x_max
+        x0 += offset * rng.uniform(0.9, 1.1)
+        x_max = x0 if x_max is None else max(x_max, x0)
+        y = lane * LANE_WIDTH
+        out["x"][n], out["y"][n], out["speed"][n], out["lane"][n] = x0, y, speed, lane
+        out["target_speed"][n] = EGO_TARGET_SPEED if ego else speed
+        out["timer"][n] = ((x0 + y) * np.pi) % LANE_CHANGE_DELAY
+        if not ego:
+            out["delta"][n] = rng.uniform(*DELTA_RANGE)
+        out["alive"][n] = True
+    return out
+
+
+class TorchWorld:
+    """``E`` highway-env highway worlds in batched torch (module docstring).
+
+    Args:
+        env_cfg: ``cfg.env`` (``name``/``scenario``, ``dt``, ``decision_period``, ``duration``, ``highway``,
+            ``scene``); a scenario outside :data:`COVERED` is refused.
+        batch: E, the worlds stepped at once.
+        device, dtype: where and in what precision the state lives (float64 to compare with highway-env).
+        duration: episode length [s] (default ``env_cfg.duration``).
+        pad_points: export lanes with this many points (as ``World``).
+    """
+
+    def __init__(self, env_cfg: Any, batch: int, device: torch.device | str = "cpu",
+                 dtype: torch.dtype = torch.float32, duration: float | None = None, pad_points: int | None = None):
+        from forsim.envs.world import lane_points
+
+        cfg = to_plain(env_cfg)
+        self.scenario = str(cfg.get("name") or cfg["scenario"])
+        check_covered(self.scenario)
+        self.config = dict(cfg.get("highway") or {})
+        self.E, self.device, self.dtype = int(batch), torch.device(device), dtype
+        self.dt = float(cfg["dt"])
+        self.frames_per_decision = round(float(cfg["decision_period"]) / self.dt)
+        self.duration = float(cfg["duration"] if duration is None else duration)
+        scene = cfg["scene"]
+        self.max_agents, self.history, self.max_lanes = int(scene["max_agents"]), int(scene["history"]), \
+            int(scene["max_lanes"])
+        self.spacing, self.crop_back = float(scene["lane_spacing"]), float(scene["crop_back"])
+        self.points = lane_points(scene)
+        self.pad_points = self.points if pad_points is None else int(pad_points)
+        self.lane_slots = max(int(self.config.get("lanes_count", 4)), 1)
+        self.capacity = int(self.config.get("vehicles_count", 0)) + 1
+        E, N = self.E, self.capacity
+        zeros = torch.zeros(E, N, dtype=dtype, device=self.device)
+        lanes0 = torch.zeros(E, N, dtype=torch.int64, device=self.device)
+        false = torch.zeros(E, N, dtype=torch.bool, device=self.device)
+        self.traffic = Traffic(
+            x=zeros.clone(), y=zeros.clone(), yaw=zeros.clone(), speed=zeros.clone(), acc=zeros.clone(),
+            steer=zeros.clone(), lane=lanes0.clone(), target_lane=lanes0.clone(), target_speed=zeros.clone(),
+            timer=zeros.clone(), crashed=false.clone(), alive=false.clone(),
+            impact=torch.zeros(E, N, 2, dtype=dtype, device=self.device), has_impact=false.clone(),
+            **{k: torch.full((E, N), DEFAULT_DRIVER[k], dtype=dtype, device=self.device) for k in DRIVER_FIELDS},
+            batch_size=[E, N], device=self.device,
+        )
+        road = highway_road(self.lane_slots, self.lane_slots, dtype, self.device)
+        self.road = Road(**{k: torch.as_tensor(v, device=self.device, dtype=torch.bool if k == "valid" else
+                            (torch.int64 if np.asarray(v).dtype.kind == "i" else dtype))[None].expand(E, *np.shape(v)).clone()
+                            for k, v in road.items()}, batch_size=[E], device=self.device)
+        self.frame = torch.zeros(E, dtype=torch.int64, device=self.device)
+        self.seeds = torch.full((E,), -1, dtype=torch.int64, device=self.device)
+        self.overridden = false.clone()
+        self._hist = torch.zeros(self.history, E, N, N_AGENT_FEATURES, dtype=torch.float32, device=self.device)
+        self._hist_valid = torch.zeros(self.history, E, N, dtype=torch.bool, device=self.device)
+
+    # --- episodes ---------------------------------------------------------------------------------------
+
+    def reset(self, seeds: Sequence[int], envs: Sequence[int] | torch.Tensor | None = None) -> None:
+        """Start new episodes in worlds ``envs`` (default: all, in order) with highway-env seeds ``seeds``."""
+        envs = torch.arange(self.E) if envs is None else torch.as_tensor(envs, dtype=torch.int64).reshape(-1)
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != len(envs):
+            raise ValueError(f"reset: {len(seeds)} seeds for {len(envs)} worlds")
+        if not len(seeds):
+            return
+        drawn = [spawn_highway(s, self.config, self.capacity) for s in seeds]
+        stacked = {k: torch.as_tensor(np.stack([d[k] for d in drawn]), device=self.device) for k in drawn[0]}
+        envs = envs.to(self.device)
+        t = self.traffic
+        for name in ("x", "y", "yaw", "speed", "target_speed", "timer", "delta"):
+            getattr(t, name)[envs] = stacked[name].to(self.dtype)
+        t.lane[envs] = stacked["lane"]
+        t.target_lane[envs] = stacked["lane"]
+        t.alive[envs] = stacked["alive"]
+        for name in ("acc", "steer"):
+            getattr(t, name)[envs] = 0.0
+        for name in ("crashed", "has_impact"):
+            getattr(t, name)[envs] = False
+        t.impact[envs] = 0.0
+        self.overridden[envs] = False
+        self.frame[envs] = 0
+        self.seeds[envs] = torch.as_tensor(seeds, device=self.device)
+        self._hist[:, envs] = 0.0
+        self._hist_valid[:, envs] = False
+        self._record(envs)
+
+    @property
+    def time(self) -> torch.Tensor:
+        """``[E]`` seconds since each world's reset."""
+        return self.frame.to(self.dtype) * self.dt
+
+    def av_on_road(self) -> torch.Tensor:
+        """``[E]`` bool: the AV is on its lane (highway-env's ``vehicle.on_road``)."""
+        return self.on_road()[:, 0]
+
+    def on_road(self) -> torch.Tensor:
+        """``[E, N]`` bool: each vehicle on its current lane (``Vehicle.on_road``: ``lane.on_lane(position)``)."""
+        t = self.traffic
+        lon, lat = lane_frame(self.road, t.xy)
+        on = on_lane(self.road, lon, lat)
+        return on.gather(2, t.lane[..., None])[..., 0] & t.alive
+
+    @property
+    def done(self) -> torch.Tensor:
+        """``[E]`` bool: the episode is over (``duration`` reached, the AV crashed or off the road)."""
+        return (self.frame >= round(self.duration / self.dt)) | self.traffic.crashed[:, 0] | ~self.av_on_road()
+
+    def step_frame(self, acc: torch.Tensor | None = None, steer: torch.Tensor | None = None,
+                   override: torch.Tensor | None = None) -> None:
+        """Advance every world one frame (``dt``), as ``World.step_frame``.
+
+        Args:
+            acc, steer: ``[E, N]`` controls [m/s^2, rad] for the vehicles ``override [E, N]`` (bool) instead of
+                their IDM/MOBIL decision. A vehicle overridden in the last frame and not in this one re-targets
+                its current lane and restarts its lane-change timer (``World.step_frame``'s hand-back).
+        """
+        t = self.traffic
+        override = torch.zeros_like(t.alive) if override is None else override & t.alive
+        handed_back = self.overridden & ~override
+        if bool(handed_back.any()):
+            t.target_lane = torch.where(handed_back, t.lane, t.target_lane)
+            t.timer = torch.where(handed_back, torch.zeros_like(t.timer), t.timer)
+        acting = t.alive & ~t.crashed & ~override
+        t, idm_acc, idm_steer = decide(t, self.road, acting)
+        # A crashed vehicle does not act: it keeps its last command (the bicycle's crash override applies).
+        new_acc = torch.where(acting, idm_acc, t.acc)
+        new_steer = torch.where(acting, idm_steer, t.steer)
+        if acc is not None:
+            new_acc = torch.where(override, acc.to(self.dtype), new_acc)
+            new_steer = torch.where(override, steer.to(self.dtype), new_steer)
+        self.traffic = advance(t, self.road, new_acc, new_steer, self.dt)
+        self.overridden = override
+        self.frame += 1
+        self._record()
+
+    # --- export ---------------------------------------------------------------------------------------
+
+    def _record(self, envs: torch.Tensor | None = None) -> None:
+        """Write the current frame of worlds ``envs`` (default all) into the history ring buffer."""
+        t = self.traffic
+        rows = torch.stack((t.x, t.y, t.yaw, t.speed, torch.full_like(t.x, VEHICLE_LENGTH),
+                            torch.full_like(t.x, VEHICLE_WIDTH), t.acc, t.steer), -1).float()
+        envs = torch.arange(self.E, device=self.device) if envs is None else envs
+        slot = self.frame[envs] % self.history
+        self._hist[slot, envs] = rows[envs]
+        self._hist_valid[slot, envs] = t.alive[envs]
+
+    def scene(self, cbv: torch.Tensor | None = None) -> Scene:
+        """The current state of every world as a ``Scene`` with batch ``[E]``, as ``World.scene``.
+
+        Args:
+            cbv: ``[E, n]`` vehicle slots held by the CBV slots (-1: empty), or None.
+        """
+        E, N, Na, H = self.E, self.capacity, self.max_agents, self.history
+        dev = self.device
+        t = self.traffic
+        xy = t.xy
+        dist = (xy - xy[:, :1]).norm(dim=-1)  # [E, N]
+        cbv_slot_of = torch.full((E, N + 1), -1, dtype=torch.int64, device=dev)  # last column: empty slots
+        if cbv is not None:
+            n_cbv = cbv.shape[1]
+            cols = torch.where(cbv >= 0, cbv, N)
+            cbv_slot_of.scatter_(1, cols, torch.arange(n_cbv, device=dev).expand(E, -1))
+        cbv_slot_of = cbv_slot_of[:, :N]
+        is_cbv = (cbv_slot_of >= 0) & t.alive
+        inf = torch.full_like(dist, math.inf)
+        priority = torch.where(is_cbv, -1.0, dist.to(torch.float64))
+        priority[:, 0] = -2.0
+        priority = torch.where(t.alive, priority, inf.to(torch.float64))
+        chosen = torch.sort(priority, dim=1, stable=True).indices[:, :Na]  # [E, Na] (or fewer if N < Na)
+        order = torch.where(chosen == 0, -1.0, dist.gather(1, chosen).to(torch.float64))
+        order = torch.where(t.alive.gather(1, chosen), order, math.inf)
+        chosen = chosen.gather(1, torch.sort(order, dim=1, stable=True).indices)
+        present = t.alive.gather(1, chosen)
+        k = chosen.shape[1]
+
+        frames = (self.frame[:, None] % H + 1 + torch.arange(H, device=dev)) % H  # [E, H] oldest first
+        e = torch.arange(E, device=dev)
+        agents = torch.zeros(E, Na, H, N_AGENT_FEATURES, device=dev)
+        valid = torch.zeros(E, Na, H, dtype=torch.bool, device=dev)
+        hist = self._hist[frames[:, None, :], e[:, None, None], chosen[:, :, None]]  # [E, k, H, F]
+        hist_valid = self._hist_valid[frames[:, None, :], e[:, None, None], chosen[:, :, None]] & present[..., None]
+        agents[:, :k] = hist * hist_valid[..., None]
+        valid[:, :k] = hist_valid
+        role = torch.full((E, Na), ROLE_PAD, dtype=torch.int64, device=dev)
+        role[:, :k] = torch.where(present, torch.where(is_cbv.gather(1, chosen), ROLE_CBV, ROLE_BACKGROUND), ROLE_PAD)
+        role[:, 0] = ROLE_AV
+        cbv_slot = torch.full((E, Na), -1, dtype=torch.int64, device=dev)
+        cbv_slot[:, :k] = torch.where(present, cbv_slot_of.gather(1, chosen), -1)
+        agent_id = torch.full((E, Na), -1, dtype=torch.int64, device=dev)
+        agent_id[:, :k] = torch.where(present, chosen, -1)
+        lanes, remap = self._crop_lanes()
+        route = torch.full((E, Na, ROUTE_LANES), -1, dtype=torch.int64, device=dev)
+        lane_of = t.lane.gather(1, chosen)
+        steps = [lane_of]
+        for _ in range(ROUTE_LANES - 1):  # the lanes a vehicle without a route drives on: successors
+            steps.append(take_lanes(self.road.successor, steps[-1]).masked_fill(steps[-1] < 0, -1))
+        ahead = torch.stack(steps, -1)  # [E, k, R] lane slots
+        mapped = remap.gather(1, torch.where(ahead >= 0, ahead, remap.shape[1] - 1).reshape(E, -1)).reshape(ahead.shape)
+        route[:, :k] = torch.where(present[..., None], mapped, -1)
+        return Scene(agents=agents, agent_valid=valid, role=role, cbv_slot=cbv_slot, agent_id=agent_id,
+                     time=self.time.float(), agent_route=route, batch_size=[E], **lanes)
+
+    def _crop_lanes(self) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """The Scene's lane fields ``[E, L, P]`` around each AV, as ``World``'s ``_LaneMap.crop`` on straight lanes,
+        and ``remap [E, La + 1]``: each lane slot's index in the Scene (-1 if not kept; the last entry maps -1)."""
+        road, t = self.road, self.traffic
+        E, La, L, P, own = self.E, self.lane_slots, self.max_lanes, self.pad_points, self.points
+        dev = self.device
+        lon, lat = lane_frame(road, t.xy[:, :1])  # [E, 1, La]: the AV on every lane
+        lon, lat = lon[:, 0].double(), lat[:, 0].double()
+        distance = lane_distance(road, lon[:, None], lat[:, None])[:, 0]
+        grid = self.spacing * torch.arange(own, device=dev, dtype=torch.float64)
+        s = (lon - self.crop_back)[..., None] + grid  # [E, La, own]
+        length = road.length.double()[..., None]
+        eps = 1e-3 * self.spacing
+        point_ok = (s + self.spacing > eps) & (s - self.spacing < length - eps)
+        s = torch.minimum(s.clamp(min=0.0), length)
+        xy = road.start.double()[:, :, None] + s[..., None] * road.direction.double()[:, :, None]  # [E, La, own, 2]
+        candidate = (point_ok.sum(-1) >= 2) & road.valid
+        rank = torch.where(candidate, distance, math.inf)
+        kept = torch.sort(rank, dim=1, stable=True).indices[:, :L]  # [E, min(La, L)]
+        kept_ok = candidate.gather(1, kept)
+        nk = kept.shape[1]
+        remap = torch.full((E, La + 1), -1, dtype=torch.int64, device=dev)
+        scene_index = torch.arange(nk, device=dev).expand(E, -1)
+        remap.scatter_(1, torch.where(kept_ok, kept, La), torch.where(kept_ok, scene_index, -1))
+        remap[:, La] = -1
+
+        def take(field, fill, dtype):
+            out = torch.full((E, L), fill, dtype=dtype, device=dev)
+            out[:, :nk] = torch.where(kept_ok, field.gather(1, kept).to(dtype), torch.as_tensor(fill, dtype=dtype))
+            return out
+
+        def remapped(field):
+            out = torch.full((E, L), -1, dtype=torch.int64, device=dev)
+            ids = field.gather(1, kept)
+            out[:, :nk] = torch.where(kept_ok, remap.gather(1, torch.where(ids >= 0, ids, La)), -1)
+            return out
+
+        lanes = torch.zeros(E, L, P, 2, dtype=torch.float32, device=dev)
+        point_valid = torch.zeros(E, L, P, dtype=torch.bool, device=dev)
+        kept_pts = point_ok.gather(1, kept[..., None].expand(-1, -1, own)) & kept_ok[..., None]
+        kept_xy = xy.gather(1, kept[..., None, None].expand(-1, -1, own, 2))
+        lanes[:, :nk, :own] = (kept_xy * kept_pts[..., None]).float()
+        point_valid[:, :nk, :own] = kept_pts
+        first = kept_pts.to(torch.int8).argmax(-1)
+        s0 = torch.zeros(E, L, dtype=torch.float32, device=dev)
+        s0[:, :nk] = torch.where(kept_ok, s.gather(1, kept[..., None].expand(-1, -1, own)).gather(2, first[..., None])[..., 0],
+                                 0.0).float()
+        fields = dict(
+            lanes=lanes, lane_point_valid=point_valid,
+            lane_valid=torch.arange(L, device=dev).expand(E, -1) < kept_ok.sum(1, keepdim=True),
+            lane_width=take(road.width, 0.0, torch.float32), lane_speed_limit=take(road.speed_limit, 0.0, torch.float32),
+            lane_left=remapped(road.left), lane_right=remapped(road.right), lane_successor=remapped(road.successor),
+            lane_branches=torch.full((E, L, MAX_BRANCHES), -1, dtype=torch.int64, device=dev),
+            lane_s0=s0, lane_length=take(road.length, 0.0, torch.float32),
+        )
+        return fields, remap
+
+
+def import_highway_env(world, torch_world: TorchWorld, env: int = 0) -> None:
+    """Copy the current state of a highway-env ``World`` (``forsim.envs.world``) into world ``env`` of
+    ``torch_world``: every vehicle's kinematics, lanes, targets, timer, crash state and IDM constants, slot = id.
+    For parity tests; the road must be the same ``straight_road_network``."""
+    from forsim.envs.world import World
+
+    assert isinstance(world, World)
+    keys = {k: j for j, k in enumerate(world._map.keys)}
+    t = torch_world.traffic
+    t.alive[env] = False
+    for v in world.vehicles:
+        n = world._id(v)
+        t.alive[env, n] = True
+        for name, value in (("x", v.position[0]), ("y", v.position[1]), ("yaw", v.heading), ("speed", v.speed),
+                            ("acc", v.action["acceleration"]), ("steer", v.action["steering"]),
+                            ("target_speed", v.target_speed), ("timer", getattr(v, "timer", 0.0)),
+                            ("delta", v.DELTA), ("comfort_acc_max", v.COMFORT_ACC_MAX),
+                            ("comfort_acc_min", v.COMFORT_ACC_MIN), ("distance_wanted", v.DISTANCE_WANTED),
+                            ("time_wanted", v.TIME_WANTED), ("politeness", v.POLITENESS),
+                            ("min_acc_gain", v.LANE_CHANGE_MIN_ACC_GAIN)):
+            getattr(t, name)[env, n] = float(value)
+        t.lane[env, n] = keys[tuple(v.lane_index)]
+        t.target_lane[env, n] = keys[tuple(v.target_lane_index)]
+        t.crashed[env, n] = bool(v.crashed)
+        t.has_impact[env, n] = v.impact is not None
+        t.impact[env, n] = torch.as_tensor(v.impact if v.impact is not None else (0.0, 0.0), dtype=t.impact.dtype)
+    torch_world.frame[env] = world.frame
+    torch_world.overridden[env] = False
+    H = torch_world.history
+    for k in range(H):  # the history ring buffer, frame by frame
+        torch_world._hist[k, env] = 0.0
+        torch_world._hist_valid[k, env] = False
+        n = min(world._hist.shape[1], torch_world.capacity)
+        torch_world._hist[k, env, :n] = torch.from_numpy(world._hist[k, :n])
+        torch_world._hist_valid[k, env, :n] = torch.from_numpy(world._hist_valid[k, :n])
