@@ -145,6 +145,37 @@ def _multiple_of(value: float, step: float) -> bool:
     return math.isclose(ratio, round(ratio), rel_tol=0.0, abs_tol=1e-6) and round(ratio) >= 1
 
 
+def _frea_problems(get) -> list[str]:
+    """``algo=frea``'s values that compose but make no sense (``conf/algo/frea.yaml``, ``conf/feasibility/``,
+    ``budget.frea``)."""
+    from forsim.frea.switch import FEASIBILITY_MODES
+
+    problems = []
+    mode = get("algo.feasibility_mode")
+    if mode not in FEASIBILITY_MODES:
+        problems.append(f"algo.feasibility_mode={mode!r}: one of {', '.join(FEASIBILITY_MODES)}")
+    for key in ("algo.control_limits.acceleration", "algo.control_limits.steering", "algo.goal_distance",
+                "algo.shaping_scale", "algo.reward.goal_radius", "algo.feasibility.delta", "algo.feasibility.radius"):
+        value = get(key)
+        if not isinstance(value, int | float) or not value > 0:
+            problems.append(f"{key}={value!r} must be > 0")
+    for key in ("budget.frea.iterations", "budget.frea.steps_per_iteration", "budget.frea.feasibility.steps",
+                "budget.frea.feasibility.updates", "algo.feasibility.batch_size"):
+        value = get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            problems.append(f"{key}={value!r} must be a whole number (>= 1)")
+    for key, closed in (("algo.feasibility.expectile", False), ("algo.feasibility.tau", True),
+                        ("algo.feasibility.gamma", False), ("algo.gae.gamma", True), ("algo.gae.lmbda", True)):
+        value = get(key)
+        if not isinstance(value, int | float) or not (0.0 < value <= 1.0 if closed else 0.0 < value < 1.0):
+            problems.append(f"{key}={value!r} must be in (0, 1{']' if closed else ')'}")
+    unsafe, safe = get("algo.feasibility.unsafe"), get("algo.feasibility.safe")
+    if not (isinstance(unsafe, int | float) and isinstance(safe, int | float) and safe <= 0 < unsafe):
+        problems.append(f"algo.feasibility.unsafe={unsafe!r} and safe={safe!r}: the constraint h must be > 0 where "
+                        "violated and <= 0 elsewhere (the LFR is V_h <= 0)")
+    return problems
+
+
 def validate(cfg: DictConfig) -> None:
     """Raise ``ConfigError`` for the first impossible value; return silently if all are sane."""
     problems: list[str] = []
@@ -223,6 +254,8 @@ def validate(cfg: DictConfig) -> None:
     gamma = get("reward.gamma")
     if gamma is not None and not 0.0 < gamma <= 1.0:
         problems.append(f"reward.gamma={gamma} must be in (0, 1]")
+    if get("algo.feasibility_mode") is not None:
+        problems += _frea_problems(get)
 
     if problems:
         raise ConfigError("invalid config:\n  - " + "\n  - ".join(problems)

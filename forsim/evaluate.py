@@ -44,6 +44,7 @@ from forsim.demos import episode_seeds, process_workers, spawn_pool
 from forsim.envs.highway import GROUP, make_env
 from forsim.envs.mix import is_mix
 from forsim.metrics import compute_metrics, episode_metrics, run_identity
+from forsim.models.planner import Planner
 from forsim.policy import TrafficPolicy, scene_of
 from forsim.scene import ROLE_AV, ROLE_CBV, ROLE_PAD, AgentFeature, trim_lanes
 
@@ -129,12 +130,14 @@ def run_episodes(env, policy: TrafficPolicy, seeds: list[int], progress: bool = 
 
 def _play(cfg_plain: dict, planner, seeds: list[int], episodes: list[int], progress: bool) -> pd.DataFrame:
     """The episodes ``seeds`` (indices ``episodes``) with their own env and greedy policy (one process's
-    share of :func:`play_evaluation`)."""
+    share of :func:`play_evaluation`). ``planner``: a ``Planner`` (its greedy ``TrafficPolicy`` drives), or
+    a greedy CBV policy module of its own (``algo=frea``'s ``forsim.frea.policy.FREAPolicy``)."""
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.create(cfg_plain)
     env = make_env(cfg, reward=cfg.reward, duration=float(cfg.budget.eval.duration))
-    return run_episodes(env, TrafficPolicy(planner, cfg.model, mode="greedy"), seeds, progress, episodes)
+    policy = TrafficPolicy(planner, cfg.model, mode="greedy") if isinstance(planner, Planner) else planner
+    return run_episodes(env, policy, seeds, progress, episodes)
 
 
 def _play_in_worker(cfg_plain: dict, planner, seeds: list[int], episodes: list[int]) -> pd.DataFrame:

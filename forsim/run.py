@@ -8,6 +8,9 @@ The recipe of one experiment (:func:`run`), in the order of the paper's pipeline
     evaluation = evaluate_stage(cfg, tuned.planner, run_dir)   # metrics.csv
     plot_training_curves(run_dir)                 # figures, after the stages
 
+``algo=frea`` has stages of its own instead of the first three (:mod:`forsim.frea`: feasibility, then PPO
+from scratch), then the same evaluation.
+
 :func:`main` first checks the config (a bad value or an added key exits with code 2 before anything is
 written), then holds the run folder (:mod:`forsim.rundir`: one process per folder, the recorded config
 must match, a complete folder is not recomputed) and runs the recipe. In a sweep a failing job records
@@ -70,6 +73,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     from forsim.demos import demos_stage
     from forsim.evaluate import evaluate_stage
     from forsim.finetune import finetune_stage
+    from forsim.frea import feasibility_stage, frea_stage, uses_frea
     from forsim.pretrain import pretrain_stage
 
     validate(cfg)
@@ -82,10 +86,17 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         log.info("algo=%s does not forward-simulate: rollout=%s and others=%s are recorded but not used",
                  cfg.algo.name, cfg.rollout.name, cfg.others.name)
 
-    logs = _timed("demos", demos_stage, cfg)
-    pre = _timed("pretrain", pretrain_stage, cfg, logs)
-    tuned = _timed("finetune", finetune_stage, cfg, pre, run_dir)
-    evaluation = _timed("evaluate", evaluate_stage, cfg, tuned.planner, run_dir)
+    if uses_frea(cfg.algo):
+        log.info("algo=frea trains its policy from scratch: demos=%s and model=%s are recorded but not used",
+                 cfg.demos.name, cfg.model.name)
+        feasibility = _timed("feasibility", feasibility_stage, cfg)
+        policy = _timed("frea", frea_stage, cfg, feasibility, run_dir)
+        evaluation = _timed("evaluate", evaluate_stage, cfg, policy, run_dir)
+    else:
+        logs = _timed("demos", demos_stage, cfg)
+        pre = _timed("pretrain", pretrain_stage, cfg, logs)
+        tuned = _timed("finetune", finetune_stage, cfg, pre, run_dir)
+        evaluation = _timed("evaluate", evaluate_stage, cfg, tuned.planner, run_dir)
     draw_figures(run_dir)
     print(summary_table(cfg, evaluation, run_dir))
     return evaluation

@@ -22,3 +22,9 @@ probe:                   # held-out states on which fine-tuning's movement is me
 eval:
   episodes: 200
   duration: 40.0
+frea:                    # algo=frea's own stages (forsim.frea)
+  feasibility:
+    steps: 50000          # decision steps of AV transitions logged for the feasibility model
+    updates: 200000       # Q_h / V_h optimiser steps (batch 1024)
+  iterations: 400
+  steps_per_iteration: 2048  # FREA's buffer: 2048 transitions

@@ -20,3 +20,9 @@ probe:                   # held-out states on which fine-tuning's movement is me
 eval:
   episodes: 50            # shared by every row of a seed (the same evaluation seeds): paired comparisons
   duration: 40.0
+frea:                    # algo=frea's own stages (forsim.frea), sized to stay within minutes on a laptop
+  feasibility:
+    steps: 800            # decision steps of AV transitions logged for the feasibility model
+    updates: 2000         # Q_h / V_h optimiser steps (batch 1024)
+  iterations: 6
+  steps_per_iteration: 512  # decision steps collected per PPO iteration (FREA's buffer: 2048 transitions)

@@ -20,3 +20,9 @@ probe:                   # held-out states on which fine-tuning's movement is me
 eval:
   episodes: 1
   duration: 8.0
+frea:                    # algo=frea's own stages (forsim.frea)
+  feasibility:
+    steps: 24             # decision steps of AV transitions logged for the feasibility model
+    updates: 20           # Q_h / V_h optimiser steps
+  iterations: 1
+  steps_per_iteration: 16 # decision steps collected per PPO iteration

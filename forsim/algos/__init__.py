@@ -103,12 +103,13 @@ def make_teacher(cfg_algo: Any, horizon: int, dt: float) -> Teacher | None:
 
 
 def loss_needs(cfg_algo: Any) -> frozenset[Need]:
-    """What the configured loss needs from the trainer (its class's ``needs``), without building it."""
+    """What the configured loss needs from the trainer (its class's ``needs``), without building it. A loss
+    class that declares none (``algo=frea``'s torchrl ``ClipPPOLoss``, trained by its own stage) needs nothing."""
     if cfg_algo.get("loss") is None:
         return frozenset()
     from hydra.utils import get_class
 
-    return get_class(cfg_algo.loss._target_).needs
+    return getattr(get_class(cfg_algo.loss._target_), "needs", frozenset())
 
 
 def uses_forward_simulation(cfg_algo: Any) -> bool:
