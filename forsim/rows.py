@@ -76,6 +76,8 @@ ROWS: tuple[Row, ...] = (
     Row("I", "grpo", "GRPO-Pluto", "grpo", _rl("grpo", *RIFT_SIM), "RLFT", 1),
     Row("I", "rift", "RIFT-Pluto", "rift", _rl("rift", *RIFT_SIM), "RLFT", 1),
     Row("I", "forsim", "ForSim-Pluto (ours)", "forsim", _rl("rift", *FORSIM_SIM), "RLFT", 1),
+    # FREA: PPO from scratch (no driving logs, no pre-training: its demos column is the default's, unused).
+    Row("I", "frea", "FREA", "frea", _rl("frea"), "RL", 1),
     # Not in the paper: the closed-loop world's own IDM/MOBIL drivers on the CBV slots, what "realistic"
     # means there and how far IL falls short of it.
     Row("I", "idm", "IDM (the world's drivers)", "idm", _rl("idm"), "reference", 2, reference=True),
