@@ -371,18 +371,17 @@ class TorchWorld:
         return fields, remap
 
 
-def import_highway_env(world, torch_world: TorchWorld, env: int = 0) -> None:
-    """Copy the current state of a highway-env ``World`` (``forsim.envs.world``) into world ``env`` of
-    ``torch_world``: every vehicle's kinematics, lanes, targets, timer, crash state and IDM constants, slot = id.
-    For parity tests; the road must be the same ``straight_road_network``."""
-    from forsim.envs.world import World
-
-    assert isinstance(world, World)
-    keys = {k: j for j, k in enumerate(world._map.keys)}
+def import_vehicles(torch_world: TorchWorld, env: int, vehicles: Sequence, keys: Sequence[tuple],
+                    ids: Sequence[int] | None = None) -> None:
+    """Copy highway-env vehicles (``IDMVehicle``s on a ``straight_road_network``) into world ``env`` of
+    ``torch_world``: kinematics, lanes and targets (``keys``: the highway-env lane index of each lane slot),
+    target speed, timer, crash state, pending impact and IDM/MOBIL constants; vehicle ``k`` goes to slot
+    ``ids[k]`` (default ``k``), every other slot is emptied. For parity tests."""
+    index = {tuple(k): j for j, k in enumerate(keys)}
     t = torch_world.traffic
     t.alive[env] = False
-    for v in world.vehicles:
-        n = world._id(v)
+    for k, v in enumerate(vehicles):
+        n = k if ids is None else int(ids[k])
         t.alive[env, n] = True
         for name, value in (("x", v.position[0]), ("y", v.position[1]), ("yaw", v.heading), ("speed", v.speed),
                             ("acc", v.action["acceleration"]), ("steer", v.action["steering"]),
@@ -392,17 +391,21 @@ def import_highway_env(world, torch_world: TorchWorld, env: int = 0) -> None:
                             ("time_wanted", v.TIME_WANTED), ("politeness", v.POLITENESS),
                             ("min_acc_gain", v.LANE_CHANGE_MIN_ACC_GAIN)):
             getattr(t, name)[env, n] = float(value)
-        t.lane[env, n] = keys[tuple(v.lane_index)]
-        t.target_lane[env, n] = keys[tuple(v.target_lane_index)]
+        t.lane[env, n] = index[tuple(v.lane_index)]
+        t.target_lane[env, n] = index[tuple(v.target_lane_index)]
         t.crashed[env, n] = bool(v.crashed)
         t.has_impact[env, n] = v.impact is not None
         t.impact[env, n] = torch.as_tensor(v.impact if v.impact is not None else (0.0, 0.0), dtype=t.impact.dtype)
-    torch_world.frame[env] = world.frame
     torch_world.overridden[env] = False
-    H = torch_world.history
-    for k in range(H):  # the history ring buffer, frame by frame
-        torch_world._hist[k, env] = 0.0
-        torch_world._hist_valid[k, env] = False
-        n = min(world._hist.shape[1], torch_world.capacity)
-        torch_world._hist[k, env, :n] = torch.from_numpy(world._hist[k, :n])
-        torch_world._hist_valid[k, env, :n] = torch.from_numpy(world._hist_valid[k, :n])
+
+
+def import_highway_env(world, torch_world: TorchWorld, env: int = 0) -> None:
+    """Copy the current state of a highway-env ``World`` (``forsim.envs.world``) into world ``env`` of
+    ``torch_world`` (:func:`import_vehicles`, slot = the vehicle's id), with its frame count and history."""
+    import_vehicles(torch_world, env, world.vehicles, world._map.keys, ids=[world._id(v) for v in world.vehicles])
+    torch_world.frame[env] = world.frame
+    n = min(world._hist.shape[1], torch_world.capacity)
+    torch_world._hist[:, env] = 0.0
+    torch_world._hist_valid[:, env] = False
+    torch_world._hist[:, env, :n] = torch.from_numpy(world._hist[:, :n])
+    torch_world._hist_valid[:, env, :n] = torch.from_numpy(world._hist_valid[:, :n])

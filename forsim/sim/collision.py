@@ -162,10 +162,11 @@ def sat_collisions(
     batch, n = boxes.shape[:-2], boxes.shape[-2]
     boxes, displacement = boxes.reshape(-1, n, 5), displacement.reshape(-1, n, 2)
     reach, valid = reach.reshape(-1, n), valid.reshape(-1, n)
-    centre = boxes[..., :2]
     diagonal = torch.hypot(boxes[..., BOX_LENGTH], boxes[..., BOX_WIDTH])
-    distance = (centre.unsqueeze(-3) - centre.unsqueeze(-2)).norm(dim=-1)  # [B, i, j]
-    near = distance <= (diagonal.unsqueeze(-1) + diagonal.unsqueeze(-2)) / 2 + reach.unsqueeze(-1)
+    x, y = boxes[..., BOX_X], boxes[..., BOX_Y]
+    dx, dy = x.unsqueeze(-2) - x.unsqueeze(-1), y.unsqueeze(-2) - y.unsqueeze(-1)  # [B, i, j] (x, y apart: faster)
+    radius = (diagonal.unsqueeze(-1) + diagonal.unsqueeze(-2)) / 2 + reach.unsqueeze(-1)
+    near = (dx * dx + dy * dy <= radius * radius) & (radius >= 0)  # |gap| <= radius, without the root
     upper = torch.ones(n, n, dtype=torch.bool, device=boxes.device).triu(1)
     w, i, j = (near & upper & valid.unsqueeze(-1) & valid.unsqueeze(-2)).nonzero(as_tuple=True)
     # Only the pairs close enough to collide (few): [P, ...]

@@ -74,10 +74,11 @@ def lane_frame(road: Road, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     Returns:
         ``(lon, lat)``, each ``[E, M, La]`` [m] (``StraightLane.local_coordinates``).
     """
-    delta = xy[:, :, None, :] - road.start[:, None]  # [E, M, La, 2]
+    dx = xy[..., 0, None] - road.start[:, None, :, 0]  # [E, M, La] (x and y apart: no trailing dim of 2)
+    dy = xy[..., 1, None] - road.start[:, None, :, 1]
     ux, uy = road.direction[:, None, :, 0], road.direction[:, None, :, 1]
-    lon = delta[..., 0] * ux + delta[..., 1] * uy
-    lat = -delta[..., 0] * uy + delta[..., 1] * ux
+    lon = dx * ux + dy * uy
+    lat = -dx * uy + dy * ux
     return lon, lat
 
 

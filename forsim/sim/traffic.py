@@ -123,121 +123,160 @@ def not_zero(x: torch.Tensor, eps: float = NOT_ZERO) -> torch.Tensor:
     return torch.where(x.abs() > eps, x, torch.where(x >= 0, torch.full_like(x, eps), torch.full_like(x, -eps)))
 
 
-def gather_vehicles(field: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """``field [E, N]`` at vehicle slots ``index [E, ...]`` (-1 reads slot 0: mask the result)."""
-    flat = index.reshape(index.shape[0], -1).clamp(min=0)
-    return torch.gather(field, 1, flat).reshape(index.shape)
-
-
 # --- 1. IDM ---------------------------------------------------------------------------------------------
 
-
-def lon_at(lon: torch.Tensor, vehicle: torch.Tensor, lane: torch.Tensor) -> torch.Tensor:
-    """``lon [E, N, La]`` of vehicles ``vehicle [E, Q]`` on lanes ``lane [E, Q]`` (-1 reads 0: mask it) -> ``[E, Q]``."""
-    n_lanes = lon.shape[2]
-    flat = vehicle.clamp(min=0) * n_lanes + lane.clamp(min=0)
-    return torch.gather(lon.reshape(lon.shape[0], -1), 1, flat)
+# The packed columns of View.rows: what IDM and MOBIL read of a vehicle.
+_SPEED, _YAW, _V0, _LANE = 0, 1, 2, 3
+_PARAMS = {name: 4 + k for k, name in enumerate(DRIVER_FIELDS)}
 
 
-def idm_acceleration(traffic: Traffic, road: Road, lon: torch.Tensor, decider: torch.Tensor, ego: torch.Tensor,
-                     front: torch.Tensor) -> torch.Tensor:
+class View:
+    """Every vehicle of every world as one row, so that one gather reads a vehicle: ``rows [E (N + 1), K]``
+    (speed [m/s], yaw [rad], v0 = the target speed clipped to ``[0, speed limit of its lane]`` [m/s], lane, then
+    the :data:`DRIVER_FIELDS`) and ``lon [E (N + 1), La]``. Vehicle ``n`` of world ``e`` is row
+    ``e (N + 1) + n``; row ``e (N + 1) + N``, all zeros, is world ``e``'s "no vehicle" (slot -1)."""
+
+    def __init__(self, traffic: Traffic, road: Road, lon: torch.Tensor):
+        E, N, La = lon.shape
+        limit = take_lanes(road.speed_limit, traffic.lane)
+        v0 = torch.minimum(traffic.target_speed.clamp(min=0.0), limit)
+        columns = [traffic.speed, traffic.yaw, v0, traffic.lane.to(traffic.speed.dtype)]
+        columns += [getattr(traffic, name) for name in DRIVER_FIELDS]
+        own = torch.stack(columns, -1)
+        self.rows = torch.cat((own, own.new_zeros(E, 1, own.shape[-1])), 1).reshape(E * (N + 1), -1)
+        self.lon = torch.cat((lon, lon.new_zeros(E, 1, La)), 1).reshape(E * (N + 1), La)
+        self.E, self.N = E, N
+
+    def row(self, slot: torch.Tensor, world: torch.Tensor) -> torch.Tensor:
+        """``[Q]`` rows of vehicle slots ``slot [Q]`` (-1: the world's "no vehicle" row) in worlds ``world [Q]``."""
+        return world * (self.N + 1) + torch.where(slot >= 0, slot, self.N)
+
+    def take(self, row: torch.Tensor) -> torch.Tensor:
+        """``[Q, K]`` the rows ``row [Q]`` (``index_select``: much faster than advanced indexing on CPU)."""
+        return self.rows.index_select(0, row)
+
+    def lon_on(self, row: torch.Tensor, lane: torch.Tensor) -> torch.Tensor:
+        """``[Q]`` the lon [m] of rows ``row`` on lanes ``lane`` (both ``[Q]``)."""
+        return self.lon.reshape(-1).index_select(0, row * self.lon.shape[1] + lane.clamp(min=0))
+
+
+def desired_gap(speed: torch.Tensor, yaw: torch.Tensor, front_speed: torch.Tensor, front_yaw: torch.Tensor,
+                params: torch.Tensor) -> torch.Tensor:
+    """highway-env's ``IDMVehicle.desired_gap`` (projected) with the deciding vehicle's constants ``params``
+    (:class:`View` rows): ``s* = s0 + v T + v dv / (2 sqrt(-a_max a_min))``, ``dv = v - v_front cos(yaw_front - yaw)``
+    [m]; everything broadcast (``params [..., K]``)."""
+    dv = speed - front_speed * torch.cos(front_yaw - yaw)
+    ab = -params[..., _PARAMS["comfort_acc_max"]] * params[..., _PARAMS["comfort_acc_min"]]
+    return params[..., _PARAMS["distance_wanted"]] + speed * params[..., _PARAMS["time_wanted"]] \
+        + speed * dv / (2 * torch.sqrt(ab))
+
+
+def idm_acceleration(view: View, decider: torch.Tensor, ego: torch.Tensor, front: torch.Tensor,
+                     has_ego: torch.Tensor, has_front: torch.Tensor) -> torch.Tensor:
     """highway-env's ``IDMVehicle.acceleration(ego_vehicle, front_vehicle)`` as the vehicle ``decider`` computes
-    it (with its IDM constants), for any number of (ego, front) pairs:
+    it (with its IDM constants), for ``Q`` (decider, ego, front) triples of :class:`View` rows:
 
-        v0  = clip(target_speed of the ego, 0, speed limit of the ego's lane)
+        v0  = clip(target speed of the ego, 0, speed limit of the ego's lane)
         a   = a_max (1 - (max(v, 0) / |not_zero(v0)|)^delta)
         with a front vehicle:  d  = its lon - the ego's lon, both on the ego's lane        [m]
                                a -= a_max (s*(ego, front) / not_zero(d))^2   (:func:`desired_gap`)
         0 where there is no ego vehicle (highway-env's ``if not ego_vehicle: return 0``).
 
     Args:
-        lon: ``[E, N, La]`` every vehicle's longitudinal coordinate on every lane [m] (:func:`lane_frame`).
-        decider, ego, front: ``[E, Q]`` vehicle slots (``ego`` / ``front`` -1: none).
+        decider, ego, front: ``[Q]`` rows; has_ego, has_front: ``[Q]`` bool.
     Returns:
-        ``[E, Q]`` [m/s^2].
+        ``[Q]`` [m/s^2].
     """
-    a_max = gather_vehicles(traffic.comfort_acc_max, decider)
-    delta = gather_vehicles(traffic.delta, decider)
-    v = gather_vehicles(traffic.speed, ego)
-    ego_lane = gather_vehicles(traffic.lane, ego)
-    limit = take_lanes(road.speed_limit, ego_lane)
-    v0 = torch.minimum(gather_vehicles(traffic.target_speed, ego).clamp(min=0.0), limit)
-    acc = a_max * (1 - torch.pow(v.clamp(min=0.0) / not_zero(v0).abs(), delta))
-    d = lon_at(lon, front, ego_lane) - lon_at(lon, ego, ego_lane)
-    gap = desired_gap(traffic, decider, ego, front)
-    acc = torch.where(front >= 0, acc - a_max * torch.pow(gap / not_zero(d), 2), acc)
-    return torch.where(ego >= 0, acc, torch.zeros_like(acc))
-
-
-def desired_gap(traffic: Traffic, decider: torch.Tensor, ego: torch.Tensor, front: torch.Tensor) -> torch.Tensor:
-    """highway-env's ``IDMVehicle.desired_gap`` (projected), with the ``decider``'s constants:
-    ``s* = s0 + v T + v dv / (2 sqrt(-a_max a_min))``, ``dv = v - v_front cos(yaw_front - yaw)`` [m];
-    all arguments ``[E, Q]`` vehicle slots, result ``[E, Q]``."""
-    v, yaw = gather_vehicles(traffic.speed, ego), gather_vehicles(traffic.yaw, ego)
-    dv = v - gather_vehicles(traffic.speed, front) * torch.cos(gather_vehicles(traffic.yaw, front) - yaw)
-    ab = -gather_vehicles(traffic.comfort_acc_max, decider) * gather_vehicles(traffic.comfort_acc_min, decider)
-    s0, tau = gather_vehicles(traffic.distance_wanted, decider), gather_vehicles(traffic.time_wanted, decider)
-    return s0 + v * tau + v * dv / (2 * torch.sqrt(ab))
+    params, me, other = view.take(decider), view.take(ego), view.take(front)
+    a_max = params[:, _PARAMS["comfort_acc_max"]]
+    speed, yaw, v0 = me[:, _SPEED], me[:, _YAW], me[:, _V0]
+    acc = a_max * (1 - torch.pow(speed.clamp(min=0.0) / not_zero(v0).abs(), params[:, _PARAMS["delta"]]))
+    ego_lane = me[:, _LANE].long()
+    d = view.lon_on(front, ego_lane) - view.lon_on(ego, ego_lane)
+    gap = desired_gap(speed, yaw, other[:, _SPEED], other[:, _YAW], params)
+    acc = torch.where(has_front, acc - a_max * torch.pow(gap / not_zero(d), 2), acc)
+    return torch.where(has_ego, acc, torch.zeros_like(acc))
 
 
 # --- 2. neighbours ----------------------------------------------------------------------------------------
 
 
-def neighbours(traffic: Traffic, lon: torch.Tensor, on: torch.Tensor, vehicle: torch.Tensor,
-               lane: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """highway-env's ``Road.neighbour_vehicles(vehicle, lane_index)``: the front vehicle (least lon at or
-    ahead of the vehicle's own, ``s <= s_v``) and the rear one (greatest lon behind) among the other vehicles
-    on that lane (``on_lane`` with a 1 m margin), crashed ones included.
+def neighbour_table(traffic: Traffic, lon: torch.Tensor, on: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """highway-env's ``Road.neighbour_vehicles(vehicle, lane_index)`` for every vehicle on every lane at once: the
+    front vehicle (least lon at or ahead of the vehicle's own on that lane) and the rear one (greatest lon behind)
+    among the other alive vehicles on the lane (``on_lane`` with a 1 m margin), crashed ones included.
+
+    Each lane's vehicles are sorted by lon once (``O(E La N log N)``, not a pairwise ``O(E N^2)`` search); a
+    vehicle's front is then the next vehicle on the lane in that order, its rear the previous one.
 
     Args:
-        lon: ``[E, N, La]``; on: ``[E, N, La]`` bool (:func:`on_lane` with ``NEIGHBOUR_MARGIN``).
-        vehicle, lane: ``[E, Q]`` the vehicles and the lanes to look on.
+        lon: ``[E, N, La]`` every vehicle's lon on every lane [m]; on: ``[E, N, La]`` bool
+            (:func:`forsim.sim.road.on_lane` with ``NEIGHBOUR_MARGIN``).
     Returns:
-        ``(front, rear)``, each ``[E, Q]`` vehicle slots, -1 for none.
+        ``(front, rear)``, each ``[E, N, La]`` vehicle slots, -1 for none.
     """
-    s = lon_at(lon, vehicle, lane)  # [E, Q]
-    index = lane.clamp(min=0)[..., None].expand(-1, -1, lon.shape[1])  # [E, Q, N]
-    s_all = torch.gather(lon.transpose(1, 2), 1, index)  # [E, Q, N]
-    on_all = torch.gather(on.transpose(1, 2), 1, index)
-    slots = torch.arange(lon.shape[1], device=lon.device)
-    mask = on_all & traffic.alive[:, None, :] & (slots != vehicle[..., None]) & (lane >= 0)[..., None]
-    ahead = mask & (s_all >= s[..., None])
-    behind = mask & (s_all < s[..., None])
-    inf = torch.full_like(s_all, math.inf)
-    s_front, front = torch.where(ahead, s_all, inf).min(-1)
-    s_rear, rear = torch.where(behind, s_all, -inf).max(-1)
-    return torch.where(ahead.any(-1), front, -1), torch.where(behind.any(-1), rear, -1)
+    E, N, La = lon.shape
+    key = torch.where(traffic.alive[..., None], lon, math.inf).transpose(1, 2)  # [E, La, N]
+    order = torch.sort(key, dim=-1, stable=True).indices  # [E, La, N]: sorted position -> vehicle
+    member = (on & traffic.alive[..., None]).transpose(1, 2).gather(2, order)  # [E, La, N] sorted
+    position = torch.arange(N, device=lon.device).expand(E, La, N)
+    big = torch.full_like(position, N)
+    # next / previous lane member strictly after / before each sorted position
+    after = torch.where(member, position, big).flip(-1).cummin(-1).values.flip(-1)
+    after = torch.cat((after[..., 1:], big[..., :1]), -1)
+    before = torch.where(member, position, -1).cummax(-1).values
+    before = torch.cat((torch.full_like(before[..., :1], -1), before[..., :-1]), -1)
+    rank = torch.empty_like(order).scatter_(-1, order, position)  # vehicle -> sorted position
+
+    def vehicle_at(sorted_position):
+        found = order.gather(-1, sorted_position.clamp(0, N - 1))
+        return torch.where((sorted_position >= 0) & (sorted_position < N), found, -1)
+
+    front = vehicle_at(after.gather(-1, rank)).transpose(1, 2)
+    rear = vehicle_at(before.gather(-1, rank)).transpose(1, 2)
+    return front, rear
 
 
 # --- 3. MOBIL ---------------------------------------------------------------------------------------------
 
 
-def mobil(traffic: Traffic, road: Road, lon: torch.Tensor, on: torch.Tensor, vehicle: torch.Tensor,
-          candidate: torch.Tensor) -> torch.Tensor:
-    """highway-env's ``IDMVehicle.mobil(lane_index)`` (no route): would the vehicle change to the candidate lane?
+def mobil(view: View, table: tuple[torch.Tensor, torch.Tensor], world: torch.Tensor, vehicle: torch.Tensor,
+          lane: torch.Tensor, candidate: torch.Tensor) -> torch.Tensor:
+    """highway-env's ``IDMVehicle.mobil(lane_index)`` (no route) for ``Q`` (vehicle, candidate lane) queries:
+    would the vehicle change to the candidate lane?
 
     Safety: the new follower's acceleration behind the vehicle must be at least ``-LANE_CHANGE_MAX_BRAKING_IMPOSED``.
     Incentive: ``a~_self - a_self + p (a~_new_follower - a_new_follower + a~_old_follower - a_old_follower)
     >= LANE_CHANGE_MIN_ACC_GAIN`` (``~``: after the change), all IDM accelerations with the vehicle's constants.
 
     Args:
-        vehicle, candidate: ``[E, Q]`` vehicle slots and candidate lanes.
+        table: :func:`neighbour_table`; world, vehicle, lane, candidate: ``[Q]`` the world, the vehicle slot, its
+            lane and the candidate lane.
     Returns:
-        ``[E, Q]`` bool.
+        ``[Q]`` bool.
     """
-    own_lane = gather_vehicles(traffic.lane, vehicle)
-    new_front, new_rear = neighbours(traffic, lon, on, vehicle, candidate)
-    old_front, old_rear = neighbours(traffic, lon, on, vehicle, own_lane)
+    front, rear = table
+    me = view.row(vehicle, world)
 
-    def acc(ego, front):
-        return idm_acceleration(traffic, road, lon, vehicle, ego, front)
+    def neighbour(tab, on_lane):
+        slot = tab[world, vehicle, on_lane]
+        return view.row(slot, world), slot >= 0
 
-    new_rear_acc, new_rear_pred = acc(new_rear, new_front), acc(new_rear, vehicle)
+    new_front, new_rear = neighbour(front, candidate), neighbour(rear, candidate)
+    old_front, old_rear = neighbour(front, lane), neighbour(rear, lane)
+    yes = torch.ones_like(vehicle, dtype=torch.bool)
+
+    def acc(ego, front_):
+        return idm_acceleration(view, me, ego[0], front_[0], ego[1], front_[1])
+
+    self_ = (me, yes)
+    new_rear_acc, new_rear_pred = acc(new_rear, new_front), acc(new_rear, self_)
     safe = new_rear_pred >= -LANE_CHANGE_MAX_BRAKING_IMPOSED
-    gain = acc(vehicle, new_front) - acc(vehicle, old_front)
-    politeness = gather_vehicles(traffic.politeness, vehicle)
-    gain = gain + politeness * (new_rear_pred - new_rear_acc + acc(old_rear, old_front) - acc(old_rear, vehicle))
-    return safe & (gain >= gather_vehicles(traffic.min_acc_gain, vehicle))
+    gain = acc(self_, new_front) - acc(self_, old_front)
+    params = view.take(me)
+    gain = gain + params[:, _PARAMS["politeness"]] * (
+        new_rear_pred - new_rear_acc + acc(old_rear, old_front) - acc(old_rear, self_))
+    return safe & (gain >= params[:, _PARAMS["min_acc_gain"]])
 
 
 # --- 4. lateral controller ----------------------------------------------------------------------------------
@@ -256,8 +295,7 @@ def steering_control(traffic: Traffic, road: Road, lon: torch.Tensor, lat: torch
     (a straight lane's heading is the same at the pursuit point ``lon + v TAU_PURSUIT``). ``lateral_offset``
     ``[E, N]`` [m] aims that far to the lane's ``lat > 0`` side (the driving logs' lane wander).
     """
-    vehicles = torch.arange(lon.shape[1], device=lon.device).expand(lon.shape[0], -1)
-    target_lat = lon_at(lat, vehicles, traffic.target_lane)
+    target_lat = lat.gather(2, traffic.target_lane[..., None])[..., 0]
     if lateral_offset is not None:
         target_lat = target_lat - lateral_offset
     heading = take_lanes(road.heading, traffic.target_lane)
@@ -275,16 +313,17 @@ def steering_control(traffic: Traffic, road: Road, lon: torch.Tensor, lat: torch
 def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
            lateral_offset: torch.Tensor | None = None) -> tuple[Traffic, torch.Tensor, torch.Tensor]:
     """``IDMVehicle.act`` for the vehicles ``acting [E, N]`` (alive, not crashed, not overridden): steps a-d of
-    the module docstring.
+    the module docstring. The lane-change tests (abort, MOBIL) run only for the vehicles that make them in this
+    frame (a few: MOBIL once a second per vehicle), gathered with ``nonzero``.
 
     Returns:
         ``(traffic, acc, steer)``: the state with the new ``target_lane`` and ``timer``, and the commands
         ``[E, N]`` (meaningful where ``acting``).
     """
     E, N = traffic.batch_size
-    slots = torch.arange(N, device=traffic.device).expand(E, -1)
     lon, lat = lane_frame(road, traffic.xy)
-    on = on_lane(road, lon, lat, NEIGHBOUR_MARGIN)
+    table = neighbour_table(traffic, lon, on_lane(road, lon, lat, NEIGHBOUR_MARGIN))
+    view = View(traffic, road, lon)
     lane, target = traffic.lane, traffic.target_lane.clone()
     # a. follow_road
     successor = take_lanes(road.successor, target)
@@ -293,44 +332,48 @@ def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
     # b. change_lane_policy
     changing = lane != target
     same_road = take_lanes(road.edge, lane) == take_lanes(road.edge, target)
-    abort = acting & changing & same_road & _lane_change_blocked(traffic, lon, target)
-    target = torch.where(abort, lane, target)
+    world, vehicle = (acting & changing & same_road).nonzero(as_tuple=True)
+    abort = _lane_change_blocked(traffic, view, lon, world, vehicle, target[world, vehicle])
+    target[world[abort], vehicle[abort]] = lane[world[abort], vehicle[abort]]
     due = acting & ~changing & (traffic.timer > LANE_CHANGE_DELAY)
     timer = torch.where(due, torch.zeros_like(traffic.timer), traffic.timer)
-    moving = traffic.speed.abs() >= MIN_LANE_CHANGE_SPEED
+    due &= traffic.speed.abs() >= MIN_LANE_CHANGE_SPEED
+    reach = reachable(road, lon, lat)
     for side in (road.left, road.right):  # left first: a right lane that also passes wins, as in highway-env
         candidate = take_lanes(side, lane)
-        exists = (candidate >= 0) & due & moving
-        candidate = torch.where(exists, candidate, lane)
-        close = reachable(road, lon, lat).gather(2, candidate[..., None])[..., 0]
-        change = exists & close & mobil(traffic, road, lon, on, slots, candidate)
-        target = torch.where(change, candidate, target)
+        world, vehicle = (due & (candidate >= 0)).nonzero(as_tuple=True)
+        candidate = candidate[world, vehicle]
+        close = reach[world, vehicle, candidate]
+        change = close & mobil(view, table, world, vehicle, lane[world, vehicle], candidate)
+        target[world[change], vehicle[change]] = candidate[change]
     traffic = traffic.clone(recurse=False)
     traffic.target_lane, traffic.timer = target, timer
     # c. steering, d. acceleration
     steer = steering_control(traffic, road, lon, lat, lateral_offset)
-    front, _ = neighbours(traffic, lon, on, slots, lane)
-    acc = idm_acceleration(traffic, road, lon, slots, slots, front)
-    target_front, _ = neighbours(traffic, lon, on, slots, target)
-    acc = torch.where(lane != target,
-                      torch.minimum(acc, idm_acceleration(traffic, road, lon, slots, slots, target_front)), acc)
+    world = torch.arange(E, device=lon.device).repeat_interleave(N)
+    vehicle = torch.arange(N, device=lon.device).repeat(E)
+    me = view.row(vehicle, world)
+    yes = torch.ones_like(vehicle, dtype=torch.bool)
+    front = table[0].gather(2, lane[..., None]).reshape(-1)
+    acc = idm_acceleration(view, me, me, view.row(front, world), yes, front >= 0)
+    target_front = table[0].gather(2, target[..., None]).reshape(-1)
+    target_acc = idm_acceleration(view, me, me, view.row(target_front, world), yes, target_front >= 0)
+    acc = torch.where((lane != target).reshape(-1), torch.minimum(acc, target_acc), acc).reshape(E, N)
     return traffic, acc.clamp(-ACC_MAX, ACC_MAX), steer
 
 
-def _lane_change_blocked(traffic: Traffic, lon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """``[E, N]`` change_lane_policy's abort test: another vehicle, not yet in this vehicle's target lane but
-    changing into it, is ahead within the desired gap: ``0 < d < desired_gap(self, other)``, ``d`` on this
-    vehicle's lane."""
-    E, N = traffic.batch_size
-    lane = traffic.lane
-    own = lon_at(lon, torch.arange(N, device=lon.device).expand(E, -1), lane)  # [E, N]
-    other = torch.gather(lon.transpose(1, 2), 1, lane[..., None].expand(-1, -1, N))  # [E, i, k] k on i's lane
-    d = other - own[..., None]
-    i = torch.arange(N, device=lon.device).expand(E, N, N)
-    decider = i.transpose(1, 2).reshape(E, -1)
-    gap = desired_gap(traffic, decider, decider, i.reshape(E, -1)).reshape(E, N, N)
-    into = (traffic.target_lane[:, None, :] == target[..., None]) & (lane[:, None, :] != target[..., None])
-    others = traffic.alive[:, None, :] & ~torch.eye(N, dtype=torch.bool, device=lon.device)
+def _lane_change_blocked(traffic: Traffic, view: View, lon: torch.Tensor, world: torch.Tensor, vehicle: torch.Tensor,
+                         target: torch.Tensor) -> torch.Tensor:
+    """``[Q]`` change_lane_policy's abort test for ``Q`` vehicles changing lanes: another vehicle, not in the
+    vehicle's target lane but changing into it, is ahead within the desired gap, ``0 < d < desired_gap(self,
+    other)`` with ``d`` on the vehicle's lane."""
+    lane = traffic.lane[world, vehicle]  # [Q]
+    d = lon[world, :, lane] - lon[world, vehicle, lane][:, None]  # [Q, N]
+    params = view.take(view.row(vehicle, world))
+    speed, yaw = traffic.speed[world, vehicle], traffic.yaw[world, vehicle]
+    gap = desired_gap(speed[:, None], yaw[:, None], traffic.speed[world], traffic.yaw[world], params[:, None])
+    into = (traffic.target_lane[world] == target[:, None]) & (traffic.lane[world] != target[:, None])
+    others = traffic.alive[world] & (torch.arange(lon.shape[1], device=lon.device) != vehicle[:, None])
     return (into & others & (d > 0) & (d < gap)).any(-1)
 
 

@@ -1,0 +1,198 @@
+"""The batched torch world (forsim.sim.traffic, forsim.envs.torch_world) against highway-env itself.
+
+Parity (issue 14, 4a-c): one IDM vehicle with the lateral controller; MOBIL's decision on 1,000 random states;
+whole highway-env episodes from the same seed, with and without a CBV driven into the AV (crashes, impacts).
+The Scene export against World.scene on the same states.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
+
+from forsim.envs.torch_world import TorchWorld, check_covered, import_highway_env, import_vehicles
+from forsim.envs.world import World
+from forsim.sim import traffic as T
+from forsim.sim.road import lane_frame, network_keys, on_lane
+from tests.conftest import compose_cfg
+
+F64 = torch.float64
+
+
+def _positions(world: World) -> tuple[list[int], np.ndarray]:
+    ids = [world._id(v) for v in world.vehicles]
+    return ids, np.array([v.position for v in world.vehicles])
+
+
+def _torch_positions(tw: TorchWorld, env: int, ids: list[int]) -> np.ndarray:
+    return torch.stack([tw.traffic.x[env, ids], tw.traffic.y[env, ids]], -1).numpy()
+
+
+def test_one_idm_vehicle_changing_lane_follows_highway_env_for_20_s():
+    """(a) The AV alone, started 3 m off its lane with a heading error, targets the next lane: IDM towards its
+    target speed and the lateral controller, 200 frames, positions within 1e-4 m of highway-env's."""
+    cfg = compose_cfg("env.highway.vehicles_count=0")
+    world = World(cfg.env, seed=0)
+    av = world.av
+    av.position = av.position + np.array([0.0, 3.0])
+    av.heading, av.speed, av.target_speed = 0.1, 12.0, 28.0
+    av.on_state_update()
+    av.target_lane_index = ("0", "1", min(av.lane_index[2] + 1, 3))
+    tw = TorchWorld(cfg.env, batch=1, dtype=F64)
+    import_highway_env(world, tw)
+    errors = []
+    for _ in range(200):
+        world.step_frame()
+        tw.step_frame()
+        ids, xy = _positions(world)
+        errors.append(np.abs(_torch_positions(tw, 0, ids) - xy).max())
+    assert max(errors) < 1e-4
+    assert abs(world.av.speed - 12.0) > 5.0  # it did accelerate, and changed lane
+    assert abs(world.av.position[1] - 4.0 * world.av.target_lane_index[2]) < 0.5
+
+
+def _random_road_state(rng: np.random.Generator, road: Road) -> list[IDMVehicle]:
+    """3-12 IDM vehicles on a 4-lane road within 120 m, some off their lane centre, varied constants."""
+    vehicles = []
+    for _ in range(int(rng.integers(3, 13))):
+        lane = int(rng.integers(0, 4))
+        v = IDMVehicle(road, np.array([rng.uniform(0, 120), 4.0 * lane + rng.uniform(-1.5, 1.5)]),
+                       heading=rng.uniform(-0.1, 0.1), speed=rng.uniform(0.5, 32.0),
+                       target_speed=rng.uniform(15.0, 35.0))
+        v.DELTA = rng.uniform(3.5, 4.5)
+        v.POLITENESS = rng.uniform(0.0, 1.0)
+        v.LANE_CHANGE_MIN_ACC_GAIN = rng.uniform(0.0, 0.5)
+        vehicles.append(v)
+    road.vehicles = vehicles
+    return vehicles
+
+
+def test_mobil_decides_as_highway_env_on_1000_random_states():
+    """(b) For 1,000 random states, a random vehicle's MOBIL verdict on each side lane equals ``IDMVehicle.mobil``."""
+    rng = np.random.default_rng(0)
+    network = RoadNetwork.straight_road_network(lanes=4, length=10000.0)
+    keys = network_keys(network)
+    cfg = compose_cfg()
+    n = 1000
+    tw = TorchWorld(cfg.env, batch=n, dtype=F64)
+    chooser, expected = [], []
+    for e in range(n):
+        road = Road(network, np_random=np.random.RandomState(0))
+        vehicles = _random_road_state(rng, road)
+        k = int(rng.integers(len(vehicles)))
+        v = vehicles[k]
+        sides = road.network.side_lanes(v.lane_index)
+        side = sides[int(rng.integers(len(sides)))]
+        import_vehicles(tw, e, vehicles, keys)
+        chooser.append((k, keys.index(tuple(v.lane_index)), keys.index(side)))
+        expected.append(bool(v.mobil(side)))
+    t = tw.traffic
+    lon, lat = lane_frame(tw.road, t.xy)
+    table = T.neighbour_table(t, lon, on_lane(tw.road, lon, lat, T.NEIGHBOUR_MARGIN))
+    view = T.View(t, tw.road, lon)
+    k, lane, side = (torch.tensor(c) for c in zip(*chooser, strict=True))
+    got = T.mobil(view, table, torch.arange(n), k, lane, side)
+    expected = torch.tensor(expected)
+    assert 0.1 < expected.float().mean() < 0.9  # both verdicts are exercised
+    assert torch.equal(got, expected), f"{int((got != expected).sum())} of {n} verdicts differ"
+
+
+@pytest.mark.parametrize("drive_into_av", [False, True])
+def test_whole_highway_env_episodes_from_the_same_seed(drive_into_av: bool):
+    """(c) Reset from a highway-env seed gives highway-env's initial state (spawning, IDM exponents, timers, target
+    speeds), and every vehicle's trajectory stays within 1e-3 m of highway-env's for 15 s; with a CBV driven into the
+    AV, through the crash (the impact displacement, the crashed vehicles braking to a stop)."""
+    cfg = compose_cfg()
+    seeds = [1, 2]
+    tw = TorchWorld(cfg.env, batch=len(seeds), dtype=F64)
+    tw.reset(seeds)
+    worlds = [World(cfg.env, seed=s) for s in seeds]
+    for e, world in enumerate(worlds):
+        ids, xy = _positions(world)
+        assert np.abs(_torch_positions(tw, e, ids) - xy).max() < 1e-9
+        for v, n in zip(world.vehicles, ids, strict=True):
+            assert tw.traffic.delta[e, n].item() == v.DELTA
+            assert tw.traffic.timer[e, n].item() == pytest.approx(v.timer, abs=1e-12)
+            assert tw.traffic.target_speed[e, n].item() == pytest.approx(v.target_speed, abs=1e-12)
+    cbv = 1  # the first background vehicle
+    errors = []
+    for _ in range(150):
+        acc = torch.zeros(len(seeds), tw.capacity, dtype=F64)
+        steer, override = torch.zeros_like(acc), torch.zeros_like(acc, dtype=torch.bool)
+        for e, world in enumerate(worlds):
+            controls = None
+            if drive_into_av:
+                v, av = world.vehicle(cbv), world.av
+                a = float(np.clip((av.position[0] - v.position[0]) - (v.speed - av.speed), -6, 6))
+                s = float(np.clip(0.02 * (av.position[1] - v.position[1]) - 0.5 * v.heading, -0.2, 0.2))
+                controls = {cbv: (a, s)}
+                acc[e, cbv], steer[e, cbv], override[e, cbv] = a, s, True
+            world.step_frame(controls)
+        tw.step_frame(acc, steer, override)
+        for e, world in enumerate(worlds):
+            ids, xy = _positions(world)
+            errors.append(np.abs(_torch_positions(tw, e, ids) - xy).max())
+            crashed = [v.crashed for v in world.vehicles]
+            assert tw.traffic.crashed[e, ids].tolist() == crashed
+    assert max(errors) < 1e-3
+    if drive_into_av:
+        assert all(w.av.crashed for w in worlds)
+
+
+def test_scene_export_is_world_scene_on_the_same_state():
+    """A policy sees the same Scene from either world: agents (choice, order, history), roles, CBV slots, lanes."""
+    cfg = compose_cfg()
+    world = World(cfg.env, seed=5)
+    for _ in range(23):
+        world.step_frame()
+    ids = world.ids()
+    cbvs = {int(ids[3]): 1, int(ids[5]): 0}
+    expected = world.scene(cbvs)
+    tw = TorchWorld(cfg.env, batch=2, dtype=F64)
+    tw.reset([0, 1])
+    import_highway_env(world, tw, env=1)
+    cbv = torch.full((2, 2), -1)
+    cbv[1, 1], cbv[1, 0] = int(ids[3]), int(ids[5])
+    got = tw.scene(cbv)[1]
+    for name in ("agents", "lanes", "lane_s0", "lane_length", "lane_width", "lane_speed_limit", "time"):
+        assert torch.allclose(getattr(got, name), getattr(expected, name), atol=1e-3), name
+    for name in ("agent_valid", "role", "cbv_slot", "agent_id", "lane_point_valid", "lane_valid", "lane_left",
+                 "lane_right", "lane_successor", "lane_branches", "agent_route"):
+        assert torch.equal(getattr(got, name), getattr(expected, name)), name
+
+
+def test_uncovered_scenarios_are_refused_naming_the_fix():
+    for scenario in ("merge", "roundabout", "intersection"):
+        with pytest.raises(ValueError, match="world=highway_env"):
+            check_covered(scenario)
+    check_covered("highway")
+
+
+def test_neighbour_table_is_highway_envs_neighbour_vehicles():
+    """Front and rear vehicles on every lane, for every vehicle, as ``Road.neighbour_vehicles``."""
+    rng = np.random.default_rng(1)
+    network = RoadNetwork.straight_road_network(lanes=4, length=10000.0)
+    keys = network_keys(network)
+    cfg = compose_cfg()
+    tw = TorchWorld(cfg.env, batch=50, dtype=F64)
+    states = []
+    for e in range(50):
+        road = Road(network, np_random=np.random.RandomState(0))
+        vehicles = _random_road_state(rng, road)
+        import_vehicles(tw, e, vehicles, keys)
+        states.append((road, vehicles))
+    t = tw.traffic
+    lon, lat = lane_frame(tw.road, t.xy)
+    front, rear = T.neighbour_table(t, lon, on_lane(tw.road, lon, lat, T.NEIGHBOUR_MARGIN))
+    for e, (road, vehicles) in enumerate(states):
+        for k, v in enumerate(vehicles):
+            for j, key in enumerate(keys):
+                f, r = road.neighbour_vehicles(v, key)
+                assert front[e, k, j].item() == (-1 if f is None else vehicles.index(f))
+                assert rear[e, k, j].item() == (-1 if r is None else vehicles.index(r))
+    assert math.isfinite(float(lon.sum()))
