@@ -1,0 +1,314 @@
+"""``E`` traffic worlds as one TorchRL environment (``world=torch``): ``BatchedTrafficEnv``, batch ``[E]``.
+
+The same keys and semantics as :class:`forsim.envs.highway.TrafficEnv` (its module docstring), with a leading
+world dim: ``"scene"`` a Scene with batch ``[E]``, ``("agents", ...)`` ``[E, n]``, the episode's
+``"done" | "terminated" | "truncated"`` ``[E, 1]``. The world is :class:`forsim.envs.torch_world.TorchWorld`
+(highway-env's IDM + MOBIL in batched torch); CBV selection is :class:`BatchedCBVSelector` (the rules of
+:mod:`forsim.envs.cbv` on straight roads, over every world at once); the CBVs track their plans with the
+same batched PID.
+
+Episodes end world by world: a reset with ``"_reset" [E, 1]`` starts new episodes in those worlds only (the
+next seeds of the env's seed counter, in world order), and one with only ``("agents", "_reset")`` set leaves
+every world as it is (freed CBV slots are refilled a step later, as in ``TrafficEnv``). ``reset_worlds``
+starts chosen worlds on chosen seeds (the evaluation's episodes).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from forsim.config import to_plain
+from forsim.envs.cbv import FREE
+from forsim.envs.highway import CBV_CONTROLS, GROUP, scene_spec
+from forsim.envs.torch_world import TorchWorld
+from forsim.reward import RewardModel, transition_reward
+from forsim.scene import Scene
+from forsim.sim.pid import PIDController
+from forsim.sim.road import take_lanes
+
+
+class BatchedCBVSelector:
+    """:class:`forsim.envs.cbv.CBVSelector` over ``E`` worlds at once, on straight roads (no route paths):
+    ``slots [E, n]`` vehicle slots held, ``FREE`` where empty. Eligibility, criticality score, release and
+    fill order are those of :mod:`forsim.envs.cbv` (its module docstring)."""
+
+    def __init__(self, batch: int, n_cbv: int, radius: float, release_radius: float, lane_width: float = 4.0,
+                 horizon: float = 5.0, dist_scale: float = 10.0, time_scale: float = 2.0, device="cpu"):
+        if release_radius < radius:
+            raise ValueError(f"cbv_release_radius ({release_radius}) must be >= cbv_radius ({radius})")
+        self.n_cbv, self.radius, self.release_radius, self.lane_width = n_cbv, radius, release_radius, lane_width
+        self.horizon, self.dist_scale, self.time_scale = horizon, dist_scale, time_scale
+        self.slots = torch.full((batch, n_cbv), FREE, dtype=torch.int64, device=device)
+
+    def release(self, xy: torch.Tensor, alive: torch.Tensor, crashed: torch.Tensor, offroad: torch.Tensor) -> torch.Tensor:
+        """Free the slots whose CBV left the AV's neighbourhood (``> release_radius``), crashed, went off the road
+        or vanished. ``xy [E, N, 2]`` (slot 0 the AV), the flags ``[E, N]``. Returns ``[E, n]`` bool: freed now."""
+        held = self.slots != FREE
+        slot = self.slots.clamp(min=0)
+        far = (xy.gather(1, slot[..., None].expand(-1, -1, 2)) - xy[:, :1]).norm(dim=-1) > self.release_radius
+        bad = (~alive | crashed | offroad).gather(1, slot) | far
+        freed = held & bad
+        self.slots[freed] = FREE
+        return freed
+
+    def fill(self, xy: torch.Tensor, vel: torch.Tensor, ref_yaw: torch.Tensor, available: torch.Tensor,
+             skip: torch.Tensor) -> torch.Tensor:
+        """Give the free slots (but ``skip [E, n]``) to the most critical eligible vehicles not yet held, lowest
+        free slot first. ``xy, vel [E, N, 2]``; ``ref_yaw [E]`` the heading of the AV's lane; ``available [E, N]``
+        (background, not crashed, on the road). Returns ``slots``."""
+        E, N = available.shape
+        rel, rel_vel = xy - xy[:, :1], vel - vel[:, :1]
+        c, s = torch.cos(ref_yaw)[:, None], torch.sin(ref_yaw)[:, None]
+        lon, lat = rel[..., 0] * c + rel[..., 1] * s, -rel[..., 0] * s + rel[..., 1] * c
+        same = lat.abs() < 0.5 * self.lane_width
+        adjacent = ~same & (lat.abs() < 1.5 * self.lane_width)
+        ok = available & (torch.hypot(lon, lat) <= self.radius) & ((same & (lon > 0)) | adjacent)
+        held = torch.zeros(E, N + 1, dtype=torch.bool, device=ok.device)
+        held.scatter_(1, torch.where(self.slots >= 0, self.slots, N), True)
+        ok &= ~held[:, :N]
+        vv = (rel_vel * rel_vel).sum(-1)
+        t_ca = (-(rel * rel_vel).sum(-1) / vv.clamp(min=1e-9)).clamp(0.0, self.horizon)
+        d_ca = (rel + rel_vel * t_ca[..., None]).norm(dim=-1)
+        score = torch.where(ok, torch.exp(-d_ca / self.dist_scale - t_ca / self.time_scale), -1.0)
+        ranked = torch.sort(-score.double(), dim=1, stable=True).indices  # most critical first
+        n_ok = ok.sum(1, keepdim=True)
+        free = (self.slots == FREE) & ~skip
+        rank = free.long().cumsum(1) - 1  # the r-th free slot takes the r-th candidate
+        take = free & (rank < n_ok)
+        chosen = ranked.gather(1, rank.clamp(min=0, max=N - 1))
+        self.slots = torch.where(take, chosen, self.slots)
+        return self.slots
+
+
+class BatchedTrafficEnv(EnvBase):
+    """``E`` worlds with PID-tracked CBVs (module docstring). Args: those of ``TrafficEnv`` (``cfg.env``'s keys,
+    ``horizon``, ``reward``, ``seed``, ``pid``, ``cbv_control``) and ``batch`` E, ``device``, ``dtype`` (the
+    world's precision). Junction scenarios and ``env=mix`` are refused (``forsim.envs.torch_world.COVERED``)."""
+
+    def __init__(self, *, scene: Mapping, highway: Mapping | None = None, reward: RewardModel, batch: int = 16,
+                 scenario: str = "highway", dt: float = 0.1, decision_period: float = 0.5,
+                 duration: float | None = 40.0, n_cbv: int = 2, cbv_radius: float = 60.0,
+                 cbv_release_radius: float = 80.0, horizon: int = 40, seed: int = 0, name: str | None = None,
+                 pid: PIDController | None = None, cbv_control: str = "policy", cbv_routes: bool = False,
+                 mix: Mapping | None = None, scenarios: Mapping | None = None, device: str | torch.device = "cpu",
+                 dtype: torch.dtype = torch.float32):
+        super().__init__(batch_size=torch.Size([batch]), device=device)
+        if mix is not None:
+            raise ValueError("world=torch models env=highway, not env=mix (its junctions stay with highway-env): "
+                             "use world=highway_env for it")
+        if cbv_control not in CBV_CONTROLS:
+            raise ValueError(f"cbv_control={cbv_control!r}: one of {CBV_CONTROLS}")
+        self.cbv_control, self.name = cbv_control, name or scenario
+        env_cfg = {"name": self.name, "scenario": scenario, "dt": dt, "decision_period": decision_period,
+                   "duration": duration, "highway": to_plain(highway or {}), "scene": to_plain(scene)}
+        self.E, self.n_cbv, self.horizon, self.dt = int(batch), int(n_cbv), int(horizon), float(dt)
+        self.reward_model = reward
+        self.world = TorchWorld(env_cfg, batch=self.E, device=device, dtype=dtype)
+        self.frames = self.world.frames_per_decision
+        self.selector = BatchedCBVSelector(self.E, self.n_cbv, float(cbv_radius), float(cbv_release_radius),
+                                           device=device)
+        self.pid = pid or PIDController()
+        self._ctrl = self.pid.init_state((self.E, self.n_cbv), dtype=dtype, device=device)
+        self._next_seed = int(seed)
+        self._last: TensorDictBase | None = None
+        self.world.reset(list(range(self.E)))
+        self._make_specs(self.world.scene(self.selector.slots))
+
+    # --- specs ---------------------------------------------------------------------------------------
+
+    def _make_specs(self, first: Scene) -> None:
+        E, n, T = self.E, self.n_cbv, self.horizon
+        n_agents = first.role.shape[-1]
+        flag = Binary(shape=(E, n, 1), dtype=torch.bool)
+        self.observation_spec = Composite(
+            scene=_batched(scene_spec(first[0], n), E),
+            agents=Composite(
+                mask=Binary(shape=(E, n), dtype=torch.bool),
+                agent_index=Bounded(-1, n_agents - 1, shape=(E, n), dtype=torch.int64),
+                vehicle_id=Unbounded(shape=(E, n), dtype=torch.int64),
+                collision=flag.clone(), offroad=flag.clone(),
+                distance=Unbounded(shape=(E, n, 1), dtype=torch.float32),
+                shape=(E, n),
+            ),
+            shape=(E,),
+        )
+        self.action_spec = Composite(
+            agents=Composite(action=Unbounded(shape=(E, n, T, 6), dtype=torch.float32), shape=(E, n)), shape=(E,))
+        self.reward_spec = Composite(
+            agents=Composite(reward=Unbounded(shape=(E, n, 1), dtype=torch.float32), shape=(E, n)), shape=(E,))
+        episode = Categorical(2, shape=(E, 1), dtype=torch.bool)
+        self.done_spec = Composite(
+            done=episode.clone(), terminated=episode.clone(), truncated=episode.clone(),
+            agents=Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=(E, n)),
+            shape=(E,),
+        )
+
+    # --- seeding / reset -----------------------------------------------------------------------------
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._next_seed = int(seed or 0)
+
+    def reset_worlds(self, worlds: Sequence[int] | torch.Tensor, seeds: Sequence[int]) -> None:
+        """Start new episodes in ``worlds`` on highway-env seeds ``seeds`` (their CBV slots emptied, then filled)."""
+        worlds = torch.as_tensor(worlds, dtype=torch.int64, device=self.device).reshape(-1)
+        if not len(worlds):
+            return
+        self.world.reset(seeds, worlds)
+        self.selector.slots[worlds] = FREE
+        self._ctrl.turn_errors[worlds] = 0.0
+        self._ctrl.speed_errors[worlds] = 0.0
+        mask = torch.zeros(self.E, dtype=torch.bool, device=self.device)
+        mask[worlds] = True
+        self._select(release=False, worlds=mask)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        root = None if tensordict is None else tensordict.get("_reset", None)
+        if self._last is not None and tensordict is not None and (root is None or not bool(root.any())):
+            out = self._last.clone()  # only freed CBV slots: the episodes go on
+            for key in ("done", "terminated", "truncated"):
+                out.get((GROUP, key)).zero_()
+            return out
+        worlds = torch.arange(self.E, device=self.device) if root is None or self._last is None \
+            else root.reshape(-1).nonzero()[:, 0]
+        seeds = list(range(self._next_seed, self._next_seed + len(worlds)))
+        self._next_seed += len(worlds)
+        self.reset_worlds(worlds, seeds)
+        zero = torch.zeros(self.E, self.n_cbv, 1, dtype=torch.bool, device=self.device)
+        out = self._observe(zero, zero, torch.zeros(self.E, self.n_cbv, 1, device=self.device))
+        if self._last is not None and len(worlds) < self.E:  # the other worlds keep their last observation
+            keep = torch.ones(self.E, dtype=torch.bool, device=self.device)
+            keep[worlds] = False
+            out[keep] = self._last[keep]
+        out.update(_dones(torch.zeros(self.E, 1, dtype=torch.bool, device=self.device), zero))
+        self._last = out
+        return out.clone()
+
+    # --- step ----------------------------------------------------------------------------------------
+
+    def _cbv_states(self) -> torch.Tensor:
+        """``[E, n, 4]`` each CBV slot's vehicle (x, y, yaw, speed) (slot 0's, the AV's, where empty)."""
+        t, slot = self.world.traffic, self.selector.slots.clamp(min=0)
+        return torch.stack([getattr(t, k).gather(1, slot) for k in ("x", "y", "yaw", "speed")], -1)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        world, E, n = self.world, self.E, self.n_cbv
+        slots = self.selector.slots.clone()
+        held = slots != FREE
+        plan = tensordict.get((GROUP, "action")).to(world.dtype)
+        override = torch.zeros(E, world.capacity, dtype=torch.bool, device=self.device)
+        if self.cbv_control == "policy":
+            override.scatter_(1, torch.where(held, slots, 0), held)
+            override[:, 0] = False  # the scatter of empty slots lands on the AV's column: never override it
+        distance = torch.zeros(E, n, device=self.device, dtype=world.dtype)
+        offroad = torch.zeros(E, n, dtype=torch.bool, device=self.device)
+        states, crash_events, off_frames = [self._cbv_states()], [], []
+        ctrl = self._ctrl
+        for frame in range(self.frames):
+            crashed_before = world.traffic.crashed.gather(1, slots.clamp(min=0))
+            acc = torch.zeros(E, world.capacity, dtype=world.dtype, device=self.device)
+            steer = torch.zeros_like(acc)
+            if self.cbv_control == "policy":
+                a, s, ctrl = self.pid(states[-1], plan, frame, ctrl, self.dt)
+                acc.scatter_(1, slots.clamp(min=0), torch.where(held, a, 0.0))
+                steer.scatter_(1, slots.clamp(min=0), torch.where(held, s, 0.0))
+            world.step_frame(acc, steer, override)
+            states.append(self._cbv_states())
+            distance += torch.where(held, (states[-1][..., :2] - states[-2][..., :2]).norm(dim=-1), 0.0)
+            off_now = ~world.on_road().gather(1, slots.clamp(min=0)) & held
+            offroad |= off_now
+            off_frames.append(off_now)
+            crash_events.append(world.traffic.crashed.gather(1, slots.clamp(min=0)) & ~crashed_before & held)
+        self._ctrl = PIDState_where(held, ctrl, self._ctrl)
+        collision = world.traffic.crashed.gather(1, slots.clamp(min=0)) & held
+        av_crashed = world.traffic.crashed[:, 0]
+        episode_done = world.done
+        freed = self._select(release=True)
+        terminated = freed & (collision | offroad)
+        truncated = (freed & ~terminated) | (episode_done[:, None] & held & ~terminated)
+
+        out = self._observe(collision[..., None], offroad[..., None], distance[..., None].float())
+        frames = torch.stack(states, 2).float()  # [E, n, frames + 1, 4]
+        scene = Scene.from_tensordict(out["scene"]).unsqueeze(1).expand(E, n)  # each slot its world's scene
+        per_frame = transition_reward(self.reward_model, scene, frames, torch.stack(crash_events, -1),
+                                      torch.stack(off_frames, -1), self.dt)
+        reward = torch.where(held, per_frame.sum(-1), 0.0)[..., None].float()
+        out.set((GROUP, "reward"), reward)
+        out.update(_dones(av_crashed[:, None], terminated[..., None], truncated[..., None],
+                          (episode_done & ~av_crashed)[:, None]))
+        self._last = out.exclude((GROUP, "reward"))
+        return out
+
+    # --- CBV slots and observation -------------------------------------------------------------------
+
+    def _select(self, release: bool, worlds: torch.Tensor | None = None) -> torch.Tensor:
+        """Release finished CBVs (if ``release``), then fill the other free slots (of ``worlds [E]``, default all);
+        returns the slots freed ``[E, n]``."""
+        t = self.world.traffic
+        xy = t.xy
+        on_road = self.world.on_road()
+        freed = torch.zeros(self.E, self.n_cbv, dtype=torch.bool, device=self.device)
+        if release:
+            freed = self.selector.release(xy, t.alive, t.crashed, ~on_road)
+        before = self.selector.slots.clone()
+        vel = t.speed[..., None] * torch.stack((torch.cos(t.yaw), torch.sin(t.yaw)), -1)
+        ref_yaw = take_lanes(self.world.road.heading, t.lane[:, :1])[:, 0]
+        available = t.alive & ~t.crashed & on_road
+        available[:, 0] = False
+        skip = freed if worlds is None else freed | ~worlds[:, None]
+        slots = self.selector.fill(xy, vel, ref_yaw, available, skip)
+        new = slots != before
+        self._ctrl.turn_errors[new] = 0.0
+        self._ctrl.speed_errors[new] = 0.0
+        return freed
+
+    def _observe(self, collision: torch.Tensor, offroad: torch.Tensor, distance: torch.Tensor) -> TensorDict:
+        slots = self.selector.slots
+        held = slots != FREE
+        scene = self.world.scene(slots)
+        agent_index = torch.full((self.E, self.n_cbv), -1, dtype=torch.int64, device=self.device)
+        rows = scene.cbv_slot >= 0  # [E, Na]
+        e, r = rows.nonzero(as_tuple=True)
+        agent_index[e, scene.cbv_slot[e, r]] = r
+        agents = TensorDict(mask=held.clone(), agent_index=agent_index, vehicle_id=torch.where(held, slots, -1),
+                            collision=collision, offroad=offroad, distance=distance, batch_size=(self.E, self.n_cbv))
+        return TensorDict(scene=scene.to_tensordict(), agents=agents, batch_size=(self.E,))
+
+
+def PIDState_where(mask: torch.Tensor, new, old):  # noqa: N802 - reads as the tensorclass it builds
+    """The PID state ``new`` where ``mask [E, n]`` holds, else ``old``."""
+    keep = mask[..., None]
+    out = old.clone()
+    out.turn_errors = torch.where(keep, new.turn_errors, old.turn_errors)
+    out.speed_errors = torch.where(keep, new.speed_errors, old.speed_errors)
+    return out
+
+
+def _batched(spec: Composite, batch: int) -> Composite:
+    """A per-world Scene spec with the world dim in front."""
+    return Composite({k: _expand(v, batch) for k, v in spec.items()}, shape=(batch,))
+
+
+def _expand(spec, batch: int):
+    if isinstance(spec, Bounded):
+        return Bounded(spec.space.low.expand(batch, *spec.shape), spec.space.high.expand(batch, *spec.shape),
+                       shape=(batch, *spec.shape), dtype=spec.dtype)
+    return type(spec)(shape=(batch, *spec.shape), dtype=spec.dtype)
+
+
+def _dones(episode_terminated: torch.Tensor, slot_terminated: torch.Tensor, slot_truncated: torch.Tensor | None = None,
+           episode_truncated: torch.Tensor | None = None) -> TensorDict:
+    """Done entries: episode ``[E, 1]``, slots ``[E, n, 1]`` (``_dones(zeros, zeros)``: nothing done)."""
+    slot_truncated = torch.zeros_like(slot_terminated) if slot_truncated is None else slot_truncated
+    episode_truncated = torch.zeros_like(episode_terminated) if episode_truncated is None else episode_truncated
+    E, n = slot_terminated.shape[:2]
+    return TensorDict(
+        done=episode_terminated | episode_truncated, terminated=episode_terminated, truncated=episode_truncated,
+        agents=TensorDict(done=slot_terminated | slot_truncated, terminated=slot_terminated, truncated=slot_truncated,
+                          batch_size=(E, n)),
+        batch_size=(E,),
+    )
