@@ -45,21 +45,25 @@ class TrafficPolicy(nn.Module):
 
     @torch.no_grad()
     def plan(self, td: TensorDictBase) -> TensorDict:
-        """Every slot's candidates and scores (``[n]`` TensorDict, zeros for empty slots)."""
-        agent_index = td[GROUP, "agent_index"]  # [n]
+        """Every slot's candidates and scores (``[*E, n]`` TensorDict, zeros for empty slots); ``td`` is one
+        ``TrafficEnv`` observation, or ``BatchedTrafficEnv``'s with its world dim ``[E]`` in front."""
+        agent_index = td[GROUP, "agent_index"]  # [*E, n]
         mask = td[GROUP, "mask"] & (agent_index >= 0)
-        feats = featurize(scene_of(td), agent_index.clamp_min(0), self.cfg_model)  # [n]
+        scene = scene_of(td)
+        if scene.batch_size:  # [E] worlds: each world's slots centre on its own scene
+            scene = scene.unsqueeze(-1)
+        feats = featurize(scene, agent_index.clamp_min(0), self.cfg_model).reshape(-1)  # [*E * n]
         out = self.planner(feats)
         origin = feats["origin"]
         traj = to_world(out["trajectories"].flatten(1, 2), origin[:, None, :2], origin[:, None, 2])
         plan = TensorDict(
             candidates=traj, logits=out["logits"].flatten(1), cand_valid=out["valid"].flatten(1),
             query=out["query"].flatten(1, 2), embedding=out["embedding"], ref_index=feats["ref_index"],
-            batch_size=mask.shape,
-        )
+            batch_size=feats.batch_size,
+        ).reshape(mask.shape)
         plan.masked_fill_(~mask, 0)
-        plan["cand_valid"] &= mask[:, None]
-        plan["ref_index"].masked_fill_(~mask[:, None], -1)
+        plan["cand_valid"] &= mask[..., None]
+        plan["ref_index"].masked_fill_(~mask[..., None], -1)
         return plan
 
     @torch.no_grad()
@@ -68,10 +72,10 @@ class TrafficPolicy(nn.Module):
         valid = plan["cand_valid"]
         has = valid.any(-1)
         # Empty slots act on a dummy all-valid row (their action is ignored by the env and masked).
-        index, logp = select_action(plan["logits"], valid | ~has[:, None], sample=self.mode == "sample")
-        n = index.shape[0]
-        chosen = plan["candidates"][torch.arange(n), index]
-        td.set((GROUP, "action"), chosen.masked_fill(~has[:, None, None], 0.0))
+        index, logp = select_action(plan["logits"], valid | ~has[..., None], sample=self.mode == "sample")
+        chosen = plan["candidates"].gather(-3, index[..., None, None, None].expand(
+            *index.shape, 1, *plan["candidates"].shape[-2:]))[..., 0, :, :]
+        td.set((GROUP, "action"), chosen.masked_fill(~has[..., None, None], 0.0))
         td.set((GROUP, "action_index"), index.masked_fill(~has, 0))
         td.set((GROUP, "action_log_prob"), logp.masked_fill(~has, 0.0))
         for key, value in plan.items():
