@@ -3,6 +3,7 @@
 defaults:
   - _self_                 # first: the groups and presets below override these keys
   - env: highway
+  - world: highway_env     # who steps the real domain: highway_env (every scenario) or torch (batched, env=highway)
   - model: small
   - algo: rift
   - rollout: aligned

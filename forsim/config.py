@@ -176,6 +176,23 @@ def _frea_problems(get) -> list[str]:
     return problems
 
 
+def _torch_world_problems(get) -> list[str]:
+    """``world=torch``: a scenario it models, a positive batch, a known dtype."""
+    from forsim.envs.torch_world import COVERED, DTYPES
+
+    problems = []
+    scenario = get("env.name")
+    if scenario not in COVERED:
+        problems.append(f"world=torch models env={'|'.join(COVERED)}, not env={scenario} (its lanes or junction rules "
+                        "stay with highway-env): use world=highway_env with it")
+    batch = get("world.batch")
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        problems.append(f"world.batch={batch!r} must be a whole number >= 1 (worlds stepped at once)")
+    if get("world.dtype") not in DTYPES:
+        problems.append(f"world.dtype={get('world.dtype')!r}: one of {sorted(DTYPES)}")
+    return problems
+
+
 def validate(cfg: DictConfig) -> None:
     """Raise ``ConfigError`` for the first impossible value; return silently if all are sane."""
     problems: list[str] = []
@@ -256,6 +273,8 @@ def validate(cfg: DictConfig) -> None:
         problems.append(f"reward.gamma={gamma} must be in (0, 1]")
     if get("algo.feasibility_mode") is not None:
         problems += _frea_problems(get)
+    if get("world.name") == "torch":
+        problems += _torch_world_problems(get)
 
     if problems:
         raise ConfigError("invalid config:\n  - " + "\n  - ".join(problems)

@@ -128,6 +128,99 @@ def run_episodes(env, policy: TrafficPolicy, seeds: list[int], progress: bool = 
     return pd.concat(parts, ignore_index=True)
 
 
+def _new_frames_batched(obs: TensorDictBase, worlds: torch.Tensor, frames: int, episode: np.ndarray,
+                        seed: np.ndarray, scenario: str, tick0: np.ndarray, dt: float,
+                        crashed: torch.Tensor) -> pd.DataFrame:
+    """:func:`_new_frames` for the worlds ``worlds [W]`` of a batched observation (Scene batch ``[E]``) at once;
+    ``episode, seed, tick0 [E]`` per world, ``crashed [E, V]`` each world's vehicles' crash flags (by id)."""
+    scene = trim_lanes(scene_of(obs)[worlds])
+    hist = scene.agents[:, :, -frames:, :]  # [W, N, f, F]
+    valid = scene.agent_valid[:, :, -frames:] & (scene.role != ROLE_PAD)[..., None]
+    on_road = scene.on_road(hist[..., [AgentFeature.X, AgentFeature.Y]], hist[..., AgentFeature.YAW])
+    w_idx, n_idx, f_idx = valid.nonzero(as_tuple=True)
+    rows = hist[w_idx, n_idx, f_idx].numpy()
+    world = worlds[w_idx].numpy()
+    ids = scene.agent_id[w_idx, n_idx]
+    out = pd.DataFrame(rows[:, [int(getattr(AgentFeature, c.upper())) for c in COLUMNS]], columns=COLUMNS)
+    tick = tick0[world] + f_idx.numpy()
+    out.insert(0, "episode", episode[world])
+    out.insert(1, "seed", seed[world])
+    out.insert(2, "scenario", scenario)
+    out.insert(3, "tick", tick)
+    out.insert(4, "time", np.round(tick * dt, 6))
+    out.insert(5, "agent_id", ids.numpy())
+    roles = scene.role[w_idx, n_idx].numpy()
+    out.insert(6, "role", [ROLE_NAMES.get(int(r), "background") for r in roles])
+    out.insert(7, "cbv_slot", scene.cbv_slot[w_idx, n_idx].numpy())
+    out["on_road"] = on_road[w_idx, n_idx, f_idx].numpy()
+    out["crashed"] = crashed[worlds[w_idx], ids].numpy()
+    out["_world"] = world
+    out["_step"] = tick0[world]  # rows in run_episodes' order: by step, then agent, then tick
+    return out
+
+
+def _step_rewards_batched(rows: pd.DataFrame, td: TensorDictBase, last_tick: np.ndarray) -> np.ndarray:
+    """:func:`_step_rewards` for the rows of several worlds (``rows._world``), ``last_tick [E]`` per world."""
+    drove = td[GROUP, "mask"]
+    e, k = drove.nonzero(as_tuple=True)
+    rewards = pd.Series(td["next", GROUP, "reward"][e, k, 0].numpy().astype(np.float64),
+                        index=pd.MultiIndex.from_arrays([e.numpy(), td[GROUP, "vehicle_id"][e, k].numpy()]))
+    at_end = (rows.tick.to_numpy() == last_tick[rows._world.to_numpy()])
+    keys = pd.MultiIndex.from_arrays([rows._world.to_numpy()[at_end], rows.agent_id.to_numpy()[at_end]])
+    out = np.full(len(rows), np.nan)
+    out[at_end] = rewards.reindex(keys).to_numpy()
+    lost = rewards.index.difference(keys)
+    if len(lost):
+        log.warning("the reward of (world, vehicle) %s is not logged: no longer in the Scene", list(lost))
+    return out
+
+
+@torch.no_grad()
+def run_episodes_batched(env, policy: TrafficPolicy, seeds: list[int], progress: bool = True) -> pd.DataFrame:
+    """:func:`run_episodes` on a ``BatchedTrafficEnv`` (``world=torch``): its ``E`` worlds play the episodes of
+    ``seeds`` side by side, each world taking the next seed when its episode ends; the same per-tick log (rows in
+    episode, then tick order)."""
+    E, frames, dt = env.E, env.frames, env.dt
+    queue = list(enumerate(seeds))
+    episode, seed = np.full(E, -1), np.full(E, -1)
+    tick = np.zeros(E, dtype=np.int64)
+    active = np.zeros(E, dtype=bool)
+    env.set_seed(int(seeds[0]) if seeds else 0)
+    td = env.reset()
+
+    def start(worlds: list[int]):
+        starting = [queue.pop(0) for _ in worlds[: len(queue)]]
+        for w, (i, s) in zip(worlds, starting, strict=False):
+            episode[w], seed[w], tick[w], active[w] = i, s, 0, True
+        for w in worlds[len(starting):]:
+            active[w] = False
+        return env.start([w for w, _ in zip(worlds, starting, strict=False)], [s for _, s in starting])
+
+    td = start(list(range(E)))
+    parts = []
+    bar = tqdm(total=len(seeds), desc="evaluation", unit="episode", disable=not progress)
+    while active.any():
+        td = policy(td)
+        td = env.step(td)
+        obs = td["next"]
+        worlds = torch.as_tensor(np.flatnonzero(active))
+        rows = _new_frames_batched(obs, worlds, frames, episode, seed, env.world.scenario, tick + 1, dt,
+                                   env.world.traffic.crashed)
+        rows["reward"] = _step_rewards_batched(rows, td, tick + frames)
+        parts.append(rows.drop(columns="_world"))
+        tick += frames
+        done = obs["done"].reshape(-1).numpy() & active
+        bar.update(int(done.sum()))
+        td = step_mdp(td)
+        if done.any():
+            td = start(np.flatnonzero(done).tolist())
+    bar.close()
+    if not parts:
+        return pd.DataFrame()
+    out = pd.concat(parts, ignore_index=True).sort_values(["episode", "_step"], kind="stable")
+    return out.drop(columns="_step").reset_index(drop=True)
+
+
 def _play(cfg_plain: dict, planner, seeds: list[int], episodes: list[int], progress: bool) -> pd.DataFrame:
     """The episodes ``seeds`` (indices ``episodes``) with their own env and greedy policy (one process's
     share of :func:`play_evaluation`). ``planner``: a ``Planner`` (its greedy ``TrafficPolicy`` drives), or
@@ -135,8 +228,16 @@ def _play(cfg_plain: dict, planner, seeds: list[int], episodes: list[int], progr
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.create(cfg_plain)
-    env = make_env(cfg, reward=cfg.reward, duration=float(cfg.budget.eval.duration))
     policy = TrafficPolicy(planner, cfg.model, mode="greedy") if isinstance(planner, Planner) else planner
+    if OmegaConf.select(cfg, "world.name") == "torch":  # every episode in one process, world.batch side by side
+        from forsim.envs.batched import make_batched_env
+
+        env = make_batched_env(cfg, batch=min(int(cfg.world.batch), len(seeds)), reward=cfg.reward,
+                               duration=float(cfg.budget.eval.duration))
+        out = run_episodes_batched(env, policy, seeds, progress)
+        out["episode"] = np.asarray(episodes)[out["episode"].to_numpy()]
+        return out
+    env = make_env(cfg, reward=cfg.reward, duration=float(cfg.budget.eval.duration))
     return run_episodes(env, policy, seeds, progress, episodes)
 
 
@@ -151,7 +252,7 @@ def play_evaluation(cfg: Any, planner, seeds: list[int], workers: int = 1) -> pd
     from omegaconf import OmegaConf
 
     plain = OmegaConf.to_container(cfg, resolve=True)
-    workers = max(1, min(int(workers), len(seeds)))
+    workers = 1 if OmegaConf.select(cfg, "world.name") == "torch" else max(1, min(int(workers), len(seeds)))
     if workers == 1:
         return _play(plain, planner, seeds, list(range(len(seeds))), progress=True)
     shares = [list(range(len(seeds)))[k::workers] for k in range(workers)]  # interleaved: mixed lengths

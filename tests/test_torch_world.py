@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from highway_env.road.road import Road, RoadNetwork
@@ -196,3 +197,67 @@ def test_neighbour_table_is_highway_envs_neighbour_vehicles():
                 assert front[e, k, j].item() == (-1 if f is None else vehicles.index(f))
                 assert rear[e, k, j].item() == (-1 if r is None else vehicles.index(r))
     assert math.isfinite(float(lon.sum()))
+
+
+def _batched_env(overrides: tuple[str, ...], batch: int, **kwargs):
+    """A float64 ``world=torch`` env of ``batch`` worlds on the config of ``overrides``."""
+    from forsim.envs.batched import make_batched_env
+
+    return make_batched_env(compose_cfg(*overrides, "world=torch", "world.dtype=float64"), batch=batch, **kwargs)
+
+
+def test_batched_env_passes_torchrl_checks_and_is_traffic_env_world_by_world():
+    """BatchedTrafficEnv on seed s, world 0, gives TrafficEnv's observations, CBV slots, rewards and dones on s."""
+    from torchrl.envs.utils import check_env_specs, step_mdp
+
+    from forsim.envs.highway import constant_velocity_action, make_env
+
+    cfg = compose_cfg()
+    horizon = int(cfg.model.horizon)
+    batched = _batched_env((), 2, seed=7)
+    check_env_specs(batched)
+    batched.set_seed(7)  # the check played episodes: start again from seed 7
+    single = make_env(cfg, seed=7)
+    td, btd = single.reset(), batched.reset()
+    for _ in range(12):
+        td[("agents", "action")] = constant_velocity_action(td, horizon)
+        btd[("agents", "action")] = torch.stack([constant_velocity_action(btd[e], horizon) for e in range(2)])
+        td, btd = single.step(td), batched.step(btd)
+        a, b = td["next"], btd["next"][0]
+        assert torch.allclose(a["scene", "agents"], b["scene", "agents"], atol=1e-4)
+        for key in (("agents", "vehicle_id"), ("agents", "mask"), ("agents", "done"), ("agents", "collision"), "done"):
+            assert torch.equal(a[key], b[key]), key
+        assert torch.allclose(a["agents", "reward"], b["agents", "reward"], atol=1e-4)
+        td, btd = single.maybe_reset(step_mdp(td)), batched.maybe_reset(step_mdp(btd))
+
+
+def test_batched_evaluation_logs_what_highway_env_evaluation_logs():
+    """The evaluation on world=torch (2 worlds, 3 episodes: a world takes the next seed when its episode ends) writes
+    the per-tick log highway-env's evaluation writes on the same seeds, row for row (float64 world)."""
+    from forsim.evaluate import run_episodes, run_episodes_batched
+    from forsim.envs.highway import make_env
+    from forsim.models.planner import Planner
+    from forsim.policy import TrafficPolicy
+
+    cfg = compose_cfg("budget=tiny")
+    torch.manual_seed(0)
+    policy = TrafficPolicy(Planner.from_cfg(cfg.model).eval(), cfg.model, mode="greedy")
+    seeds = [11, 12, 13]
+    expected = run_episodes(make_env(cfg, duration=2.0), policy, seeds, progress=False)
+    got = run_episodes_batched(_batched_env(("budget=tiny",), 2, duration=2.0), policy, seeds, progress=False)
+    assert got.columns.tolist() == expected.columns.tolist()
+    exact = [c for c in expected.columns if expected[c].dtype.kind not in "f"]
+    pd.testing.assert_frame_equal(got[exact], expected[exact])
+    floats = [c for c in expected.columns if c not in exact]
+    np.testing.assert_allclose(got[floats].to_numpy(float), expected[floats].to_numpy(float), atol=1e-4)
+
+
+def test_world_torch_with_a_scenario_it_does_not_model_is_a_config_error():
+    from forsim.config import ConfigError, validate
+
+    for env in ("merge", "mix"):
+        with pytest.raises(ConfigError, match="use world=highway_env"):
+            validate(compose_cfg("world=torch", f"env={env}"))
+    with pytest.raises(ConfigError, match="world.batch"):
+        validate(compose_cfg("world=torch", "world.batch=0"))
+    validate(compose_cfg("world=torch"))

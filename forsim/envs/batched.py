@@ -24,12 +24,16 @@ from torchrl.envs import EnvBase
 
 from forsim.config import to_plain
 from forsim.envs.cbv import FREE
-from forsim.envs.highway import CBV_CONTROLS, GROUP, scene_spec
+from forsim.envs.highway import GROUP, scene_spec
 from forsim.envs.torch_world import TorchWorld
 from forsim.reward import RewardModel, transition_reward
 from forsim.scene import Scene
 from forsim.sim.pid import PIDController
 from forsim.sim.road import take_lanes
+
+
+# Who drives the CBVs on the batched world: the policy's trajectories (PID-tracked) or the world's IDM/MOBIL.
+BATCHED_CONTROLS = ("policy", "idm")
 
 
 class BatchedCBVSelector:
@@ -85,6 +89,22 @@ class BatchedCBVSelector:
         return self.slots
 
 
+def make_batched_env(cfg, batch: int | None = None, **kwargs) -> BatchedTrafficEnv:
+    """``BatchedTrafficEnv`` from a composed run config (``world=torch``): ``cfg.env``'s keys and
+    ``forsim.envs.highway.env_args``, ``batch`` worlds (default ``cfg.world.batch``) of ``cfg.world.dtype`` on
+    ``cfg.device``."""
+    from omegaconf import OmegaConf
+
+    from forsim.envs.highway import env_args
+    from forsim.envs.torch_world import DTYPES
+
+    keys = OmegaConf.to_container(cfg.env, resolve=True)
+    keys.pop("_target_", None)
+    keys.update(env_args(cfg, **kwargs))
+    return BatchedTrafficEnv(**keys, batch=int(cfg.world.batch if batch is None else batch),
+                             device=str(cfg.get("device", "cpu")), dtype=DTYPES[cfg.world.dtype])
+
+
 class BatchedTrafficEnv(EnvBase):
     """``E`` worlds with PID-tracked CBVs (module docstring). Args: those of ``TrafficEnv`` (``cfg.env``'s keys,
     ``horizon``, ``reward``, ``seed``, ``pid``, ``cbv_control``) and ``batch`` E, ``device``, ``dtype`` (the
@@ -101,8 +121,9 @@ class BatchedTrafficEnv(EnvBase):
         if mix is not None:
             raise ValueError("world=torch models env=highway, not env=mix (its junctions stay with highway-env): "
                              "use world=highway_env for it")
-        if cbv_control not in CBV_CONTROLS:
-            raise ValueError(f"cbv_control={cbv_control!r}: one of {CBV_CONTROLS}")
+        if cbv_control not in BATCHED_CONTROLS:
+            raise ValueError(f"cbv_control={cbv_control!r}: world=torch drives the CBVs by {BATCHED_CONTROLS} "
+                             "(algo=frea's direct control runs on world=highway_env)")
         self.cbv_control, self.name = cbv_control, name or scenario
         env_cfg = {"name": self.name, "scenario": scenario, "dt": dt, "decision_period": decision_period,
                    "duration": duration, "highway": to_plain(highway or {}), "scene": to_plain(scene)}
@@ -173,18 +194,23 @@ class BatchedTrafficEnv(EnvBase):
             for key in ("done", "terminated", "truncated"):
                 out.get((GROUP, key)).zero_()
             return out
-        worlds = torch.arange(self.E, device=self.device) if root is None or self._last is None \
-            else root.reshape(-1).nonzero()[:, 0]
+        worlds = list(range(self.E)) if root is None or self._last is None \
+            else root.reshape(-1).nonzero()[:, 0].tolist()
         seeds = list(range(self._next_seed, self._next_seed + len(worlds)))
         self._next_seed += len(worlds)
+        return self.start(worlds, seeds)
+
+    def start(self, worlds: Sequence[int], seeds: Sequence[int]) -> TensorDictBase:
+        """Start new episodes in ``worlds`` on highway-env seeds ``seeds``; returns every world's observation
+        (the other worlds' last one, as they left it)."""
         self.reset_worlds(worlds, seeds)
         zero = torch.zeros(self.E, self.n_cbv, 1, dtype=torch.bool, device=self.device)
         out = self._observe(zero, zero, torch.zeros(self.E, self.n_cbv, 1, device=self.device))
+        out.update(_dones(torch.zeros(self.E, 1, dtype=torch.bool, device=self.device), zero))
         if self._last is not None and len(worlds) < self.E:  # the other worlds keep their last observation
             keep = torch.ones(self.E, dtype=torch.bool, device=self.device)
-            keep[worlds] = False
+            keep[list(worlds)] = False
             out[keep] = self._last[keep]
-        out.update(_dones(torch.zeros(self.E, 1, dtype=torch.bool, device=self.device), zero))
         self._last = out
         return out.clone()
 

@@ -99,6 +99,13 @@ def make_env(cfg: Any, reward: Any = None, **kwargs) -> TrafficEnv:
     the CBVs (``cfg.algo.cbv_control``; an algo that does not say: the policy) with, for direct control,
     ``cfg.algo.control_limits`` (``acceleration`` [m/s^2], ``steering`` [rad])."""
     from hydra.utils import instantiate
+
+    return instantiate(cfg.env, **env_args(cfg, reward, **kwargs), _convert_="all")
+
+
+def env_args(cfg: Any, reward: Any = None, **kwargs) -> dict:
+    """The arguments :func:`make_env` adds to ``cfg.env``'s keys (and ``forsim.envs.batched.make_batched_env``)."""
+    from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
     reward = cfg.get("reward") if reward is None else reward
@@ -110,7 +117,7 @@ def make_env(cfg: Any, reward: Any = None, **kwargs) -> TrafficEnv:
     if limits is not None:
         args["control_limits"] = (float(limits.acceleration), float(limits.steering))
     args.update(kwargs)
-    return instantiate(cfg.env, **args, _convert_="all")
+    return args
 
 
 class TrafficEnv(EnvBase):

@@ -41,6 +41,7 @@ from forsim.sim.traffic import DEFAULT_DRIVER, DELTA_RANGE, DRIVER_FIELDS, Traff
 
 # The scenarios the batched world models (cfg.env.name); the others stay with highway-env.
 COVERED = ("highway",)
+DTYPES = {"float32": torch.float32, "float64": torch.float64}  # world.dtype
 # highway-env's highway-v0 road: RoadNetwork.straight_road_network(lanes_count, speed_limit=30)
 LANE_LENGTH = 10000.0  # [m] straight_road_network's default length
 LANE_WIDTH = 4.0  # [m] StraightLane.DEFAULT_WIDTH
