@@ -11,9 +11,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from forsim.bench import env, forward, planner
+from forsim.bench import env, forward, planner, world
 
-COMMANDS = {"planner": planner, "env": env, "forward": forward}  # name -> benchmark module
+COMMANDS = {"planner": planner, "env": env, "forward": forward, "world": world}  # name -> benchmark module
 
 
 def main(argv: list[str] | None = None) -> None:
