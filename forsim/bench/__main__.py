@@ -11,9 +11,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from forsim.bench import env, forward, planner, world
+from forsim.bench import env, forward, parity, planner, world
 
-COMMANDS = {"planner": planner, "env": env, "forward": forward, "world": world}  # name -> benchmark module
+COMMANDS = {"planner": planner, "env": env, "forward": forward, "world": world, "parity": parity}  # name -> benchmark module
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -151,7 +151,10 @@ class TorchWorld:
         self.traffic = Traffic(
             x=zeros.clone(), y=zeros.clone(), yaw=zeros.clone(), speed=zeros.clone(), acc=zeros.clone(),
             steer=zeros.clone(), lane=lanes0.clone(), target_lane=lanes0.clone(), target_speed=zeros.clone(),
-            timer=zeros.clone(), crashed=false.clone(), alive=false.clone(),
+            # float64 whatever the world's dtype: ten float32 frames of 0.1 s add up to just over
+            # LANE_CHANGE_DELAY, highway-env's to just under, which would shift every MOBIL decision by a frame
+            timer=torch.zeros(E, N, dtype=torch.float64, device=self.device), crashed=false.clone(),
+            alive=false.clone(),
             impact=torch.zeros(E, N, 2, dtype=dtype, device=self.device), has_impact=false.clone(),
             **{k: torch.full((E, N), DEFAULT_DRIVER[k], dtype=dtype, device=self.device) for k in DRIVER_FIELDS},
             batch_size=[E, N], device=self.device,
@@ -181,7 +184,7 @@ class TorchWorld:
         envs = envs.to(self.device)
         t = self.traffic
         for name in ("x", "y", "yaw", "speed", "target_speed", "timer", "delta"):
-            getattr(t, name)[envs] = stacked[name].to(self.dtype)
+            getattr(t, name)[envs] = stacked[name].to(getattr(t, name).dtype)
         t.lane[envs] = stacked["lane"]
         t.target_lane[envs] = stacked["lane"]
         t.alive[envs] = stacked["alive"]

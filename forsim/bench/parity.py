@@ -1,0 +1,122 @@
+"""``python -m forsim.bench parity``: traffic statistics of the batched world against highway-env's, over many episodes.
+
+Both worlds play the same episode seeds (the AV and the background, IDM + MOBIL, no CBVs): highway-env's
+``World`` one episode after another, the ``TorchWorld`` all at once in ``--dtype`` (float32 by default: the
+precision ``world=torch`` runs in, so rounding may make the two drift apart over an episode). Per world:
+
+- the speed distribution of every vehicle at every frame: the Wasserstein distance between the two worlds',
+  beside the 95th percentile of the distance between two bootstrap resamples (by episode) of highway-env's own;
+- lane changes per km (a vehicle's current lane changing, per km driven) and collisions per km (vehicles
+  newly crashed, per km): the mean over episodes with its 95% bootstrap interval (``scipy.stats.bootstrap``,
+  episodes resampled), and whether the torch world's mean lies in highway-env's interval.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from forsim.bench.common import set_threads
+from forsim.config import compose
+
+HELP = "traffic statistics (speeds, lane changes/km, collisions/km) of the torch world against highway-env"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--duration", type=float, default=40.0, help="[s] per episode")
+    p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
+    p.add_argument("--seed", type=int, default=100000, help="first episode seed")
+    p.add_argument("--threads", type=int, default=1)
+
+
+def _highway_env_episode(world, seed: int, frames: int) -> tuple[np.ndarray, float, int, int]:
+    """Speeds [frames x vehicles], km driven, lane changes, collisions of one highway-env episode."""
+    world.reset(seed)
+    speeds, km, changes, crashes = [], 0.0, 0, 0
+    lanes = {world._id(v): v.lane_index for v in world.vehicles}
+    crashed = {world._id(v) for v in world.vehicles if v.crashed}
+    for _ in range(frames):
+        before = {world._id(v): v.position.copy() for v in world.vehicles}
+        world.step_frame()
+        for v in world.vehicles:
+            n = world._id(v)
+            km += float(np.linalg.norm(v.position - before[n])) / 1000.0
+            changes += v.lane_index != lanes[n]
+            lanes[n] = v.lane_index
+            if v.crashed and n not in crashed:
+                crashes += 1
+                crashed.add(n)
+        speeds.append([v.speed for v in world.vehicles])
+    return np.asarray(speeds).ravel(), km, changes, crashes
+
+
+def _torch_episodes(tw, seeds: list[int], frames: int) -> list[tuple[np.ndarray, float, int, int]]:
+    import torch
+
+    tw.reset(seeds)
+    t = tw.traffic
+    alive = t.alive.clone()
+    km = torch.zeros(len(seeds), dtype=torch.float64)
+    changes = torch.zeros(len(seeds), dtype=torch.int64)
+    speeds = []
+    lane, crashed0 = t.lane.clone(), t.crashed.clone()
+    for _ in range(frames):
+        xy = tw.traffic.xy.double()
+        tw.step_frame()
+        t = tw.traffic
+        km += ((t.xy.double() - xy).norm(dim=-1) * alive).sum(1) / 1000.0
+        changes += ((t.lane != lane) & alive).sum(1)
+        lane = t.lane.clone()
+        speeds.append(t.speed.double())
+    crashes = ((t.crashed & ~crashed0) & alive).sum(1)
+    speed = torch.stack(speeds, 1)  # [E, frames, N]
+    return [(speed[e][:, alive[e]].numpy().ravel(), float(km[e]), int(changes[e]), int(crashes[e]))
+            for e in range(len(seeds))]
+
+
+def run(args: argparse.Namespace) -> None:
+    import torch
+    from scipy import stats
+    from tqdm.auto import tqdm
+
+    from forsim.envs.torch_world import DTYPES, TorchWorld
+    from forsim.envs.world import World
+
+    set_threads(args.threads)
+    cfg = compose([])
+    frames = round(args.duration / float(cfg.env.dt))
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    world = World(cfg.env, duration=args.duration)
+    hw = [_highway_env_episode(world, s, frames) for s in tqdm(seeds, desc="highway-env", unit="episode")]
+    tw = TorchWorld(cfg.env, batch=len(seeds), dtype=DTYPES[args.dtype], duration=args.duration)
+    with torch.no_grad():
+        tr = _torch_episodes(tw, seeds, frames)
+
+    rng = np.random.default_rng(0)
+    hw_speed = np.concatenate([e[0] for e in hw])
+    tr_speed = np.concatenate([e[0] for e in tr])
+    distance = stats.wasserstein_distance(hw_speed, tr_speed)
+
+    def resample():
+        pick = rng.integers(0, len(hw), len(hw))
+        return np.concatenate([hw[i][0] for i in pick])
+
+    own = [stats.wasserstein_distance(resample(), resample()) for _ in range(200)]
+    print(f"{args.episodes} episodes of {args.duration:g} s per world, torch world in {args.dtype}")
+    print(f"speed [m/s]: mean highway-env {hw_speed.mean():.3f}, torch {tr_speed.mean():.3f}; Wasserstein distance "
+          f"{distance:.4f} m/s, highway-env against itself (bootstrap 95th percentile) {np.quantile(own, 0.95):.4f} m/s")
+    for name, k in (("lane changes per km", 2), ("collisions per km", 3)):
+        hw_rate = np.array([e[k] / max(e[1], 1e-9) for e in hw])
+        tr_rate = np.array([e[k] / max(e[1], 1e-9) for e in tr])
+        if hw_rate.std() == 0:  # every episode alike (no collision at all): the interval is that value
+            low = high = hw_rate.mean()
+        else:
+            ci = stats.bootstrap((hw_rate,), np.mean, confidence_level=0.95, random_state=0).confidence_interval
+            low, high = ci.low, ci.high
+        inside = low <= tr_rate.mean() <= high
+        print(f"{name}: highway-env {hw_rate.mean():.4f} [{low:.4f}, {high:.4f}], torch {tr_rate.mean():.4f} "
+              f"[{'inside' if inside else 'OUTSIDE'} highway-env's interval]")
+    same = sum(np.allclose(a[0], b[0], atol=1e-3) for a, b in zip(hw, tr, strict=True))
+    print(f"episodes whose every speed agrees within 1e-3 m/s: {same} of {len(seeds)}")
