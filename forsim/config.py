@@ -221,7 +221,8 @@ def validate(cfg: DictConfig) -> None:
                 "model.predictor.ffn_ratio",
                 "budget.demos.episodes", "budget.pretrain.epochs", "budget.pretrain.batch_size",
                 "budget.finetune.iterations", "budget.finetune.steps_per_iteration", "budget.probe.episodes",
-                "budget.probe.states", "algo.epochs", "algo.batch_size", "budget.eval.episodes", "workers"):
+                "budget.probe.states", "algo.epochs", "algo.batch_size", "budget.eval.episodes", "budget.eval.torch_episodes",
+                "workers"):
         positive(key, integer=True)
     for key in ("budget.demos.duration", "budget.eval.duration", "budget.probe.duration"):
         positive(key)

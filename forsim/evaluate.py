@@ -263,11 +263,23 @@ def play_evaluation(cfg: Any, planner, seeds: list[int], workers: int = 1) -> pd
     return pd.concat(parts).sort_values("episode", kind="stable").reset_index(drop=True)
 
 
+def eval_episodes(cfg: Any) -> int:
+    """The evaluation's episodes: ``budget.eval.episodes``, or on ``world=torch`` (which plays them side by side)
+    ``budget.eval.torch_episodes`` where the budget sets it. Either way the first ones of the seed's evaluation
+    seeds, so a longer evaluation contains the shorter one's episodes."""
+    from omegaconf import OmegaConf
+
+    episodes = int(cfg.budget.eval.episodes)
+    if OmegaConf.select(cfg, "world.name") == "torch":
+        episodes = int(OmegaConf.select(cfg, "budget.eval.torch_episodes", default=episodes))
+    return episodes
+
+
 def evaluate_stage(cfg: Any, planner, run_dir: Path) -> dict:
     """Stage 4: evaluate ``planner`` (the fine-tuned one, or for ``algo=il`` the pre-trained one) on the
     evaluation seeds of ``cfg.seed``; writes ``eval_log.csv.gz``, ``episode_metrics.csv`` and, last,
     ``metrics.csv``. The env's reward is ``cfg.reward`` whatever the algo trains on (R measures it)."""
-    seeds = episode_seeds("eval", int(cfg.seed), int(cfg.budget.eval.episodes))
+    seeds = episode_seeds("eval", int(cfg.seed), eval_episodes(cfg))
     log_df = play_evaluation(cfg, planner.eval(), seeds, workers=process_workers(cfg, len(seeds)))
     atomic_write(run_dir / "eval_log.csv.gz", lambda p: log_df.to_csv(p, index=False, compression="gzip"))
     write_episode_metrics(run_dir, log_df, cfg)
