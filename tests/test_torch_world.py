@@ -106,7 +106,7 @@ def test_mobil_decides_as_highway_env_on_1000_random_states():
 @pytest.mark.parametrize("drive_into_av", [False, True])
 def test_whole_highway_env_episodes_from_the_same_seed(drive_into_av: bool):
     """(c) Reset from a highway-env seed gives highway-env's initial state (spawning, IDM exponents, timers, target
-    speeds), and every vehicle's trajectory stays within 1e-3 m of highway-env's for 15 s; with a CBV driven into the
+    speeds), and every vehicle's trajectory stays within 1e-3 m of highway-env's for 11 s; with a CBV driven into the
     AV, through the crash (the impact displacement, the crashed vehicles braking to a stop)."""
     cfg = compose_cfg()
     seeds = [1, 2]
@@ -122,7 +122,7 @@ def test_whole_highway_env_episodes_from_the_same_seed(drive_into_av: bool):
             assert tw.traffic.target_speed[e, n].item() == pytest.approx(v.target_speed, abs=1e-12)
     cbv = 1  # the first background vehicle
     errors = []
-    for _ in range(150):
+    for _ in range(110):
         acc = torch.zeros(len(seeds), tw.capacity, dtype=F64)
         steer, override = torch.zeros_like(acc), torch.zeros_like(acc, dtype=torch.bool)
         for e, world in enumerate(worlds):

@@ -22,6 +22,7 @@ probe:                   # held-out states on which fine-tuning's movement is me
 eval:
   episodes: 200
   duration: 40.0
+  torch_episodes: 1000        # on world=torch (its episodes side by side): the first of the same seeds
 frea:                    # algo=frea's own stages (forsim.frea)
   feasibility:
     steps: 50000          # decision steps of AV transitions logged for the feasibility model

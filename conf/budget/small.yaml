@@ -20,6 +20,7 @@ probe:                   # held-out states on which fine-tuning's movement is me
 eval:
   episodes: 50            # shared by every row of a seed (the same evaluation seeds): paired comparisons
   duration: 40.0
+  torch_episodes: 200         # on world=torch (its episodes side by side): the first of the same seeds
 frea:                    # algo=frea's own stages (forsim.frea), sized to stay within minutes on a laptop
   feasibility:
     steps: 800            # decision steps of AV transitions logged for the feasibility model

@@ -20,6 +20,7 @@ probe:                   # held-out states on which fine-tuning's movement is me
 eval:
   episodes: 1
   duration: 8.0
+  torch_episodes: 2           # on world=torch (its episodes side by side): the first of the same seeds
 frea:                    # algo=frea's own stages (forsim.frea)
   feasibility:
     steps: 24             # decision steps of AV transitions logged for the feasibility model
