@@ -261,3 +261,33 @@ def test_world_torch_with_a_scenario_it_does_not_model_is_a_config_error():
     with pytest.raises(ConfigError, match="world.batch"):
         validate(compose_cfg("world=torch", "world.batch=0"))
     validate(compose_cfg("world=torch"))
+
+
+def test_batched_cbv_selection_is_cbv_selectors_world_by_world():
+    """BatchedCBVSelector's release and fill give CBVSelector's slots on 200 random worlds (straight roads)."""
+    from forsim.envs.batched import BatchedCBVSelector
+    from forsim.envs.cbv import FREE, CBVSelector
+
+    rng = np.random.default_rng(3)
+    E, N, n = 200, 12, 2
+    xy = np.stack([rng.uniform(-80, 80, (E, N)), rng.choice([0.0, 4.0, 8.0, 12.0], (E, N)) + rng.normal(0, 0.5, (E, N))], -1)
+    vel = np.stack([rng.uniform(15, 30, (E, N)), rng.normal(0, 0.5, (E, N))], -1)
+    available = rng.random((E, N)) < 0.9
+    available[:, 0] = False
+    crashed, offroad = rng.random((E, N)) < 0.1, rng.random((E, N)) < 0.05
+    held = np.where(rng.random((E, n)) < 0.5, rng.integers(1, N, (E, n)), FREE)
+    held[:, 1] = np.where(held[:, 1] == held[:, 0], FREE, held[:, 1])
+    batched = BatchedCBVSelector(E, n, 60.0, 80.0)
+    batched.slots = torch.tensor(held)  # a copy: release writes into it
+    t = {k: torch.as_tensor(v) for k, v in (("xy", xy), ("vel", vel))}
+    freed = batched.release(t["xy"], torch.ones(E, N, dtype=torch.bool), torch.as_tensor(crashed),
+                            torch.as_tensor(offroad))
+    slots = batched.fill(t["xy"], t["vel"], torch.zeros(E, dtype=torch.float64), torch.as_tensor(available), freed)
+    for e in range(E):
+        one = CBVSelector(n, 60.0, 80.0)
+        one.slots = held[e].copy()
+        ids = np.arange(N)
+        f = one.release(xy[e, 0], ids, xy[e], crashed[e], offroad[e])
+        one.fill(xy[e, 0], 0.0, vel[e, 0], ids, xy[e], vel[e], available[e], skip=f)
+        assert freed[e].tolist() == f.tolist()
+        assert slots[e].tolist() == one.slots.tolist(), e
