@@ -98,6 +98,79 @@ def run_key(cfg: DictConfig) -> str:
     return config_hash(plain)
 
 
+# --- checkpoints (shared with forsim.frea's trainer) ---------------------------------------------
+
+
+def rng_state() -> dict:
+    """The torch, numpy and python RNG states, for a checkpoint."""
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def restore_rng(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def read_checkpoint(path: Path, cfg: DictConfig, version: int) -> dict | None:
+    """The checkpoint at ``path`` (None if there is none), refused when unreadable or made by a run of another
+    config (its ``key`` is not :func:`run_key` of ``cfg``) or checkpoint ``version``."""
+    if not path.exists():
+        return None
+    try:
+        ckpt = torch.load(path, weights_only=False)
+    except Exception as err:  # noqa: BLE001
+        raise RuntimeError(f"{path} is not a readable training checkpoint ({err}); move it away to start "
+                           "this run afresh") from err
+    if ckpt.get("version") != version or ckpt.get("key") != run_key(cfg):
+        raise RuntimeError(f"{path} belongs to a run with another config: use a new run folder "
+                           "(hydra.run.dir=...) or the overrides that made it")
+    return ckpt
+
+
+def total_loss(terms: TensorDict) -> torch.Tensor:
+    """The sum of a loss's ``loss_*`` terms, to back-propagate; raises :class:`NonFiniteLossError` naming the
+    first term (or diagnostic) that is NaN or infinite."""
+    total = 0.0
+    for key, value in terms.items():
+        if not torch.isfinite(value).all():
+            raise NonFiniteLossError(f"{key} is {value.item()}")
+        if key.startswith("loss_"):
+            total = total + value
+    return total
+
+
+class Checkpointed:
+    """A trainer in ``self.run_dir`` for ``self.cfg`` whose ``state(iteration, metrics)`` is written to
+    ``<run_dir>/<checkpoint_name>`` after every iteration and read back by ``read`` to resume."""
+
+    checkpoint_name: str
+    checkpoint_version: int
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run_dir / self.checkpoint_name
+
+    def save(self, iteration: int, metrics: dict) -> None:
+        state = self.state(iteration, metrics)
+        atomic_write(self.checkpoint_path, lambda p: torch.save(state, p))
+
+    def read(self) -> dict | None:
+        """The run folder's checkpoint (:func:`read_checkpoint`), None if there is none."""
+        return read_checkpoint(self.checkpoint_path, self.cfg, self.checkpoint_version)
+
+
+def truncate_scalars(run_dir: Path, iteration: int) -> None:
+    """Drop the CSV rows of ``<run_dir>/finetune/scalars`` logged after ``iteration`` (an iteration that did not
+    complete; all of them for a run that starts afresh), keeping the logger's ``\n`` line endings."""
+    folder = Path(run_dir) / "finetune" / "scalars"
+    for path in folder.rglob("*.csv") if folder.exists() else []:
+        with path.open(newline="") as f:
+            rows = [r for r in csv.reader(f) if r and int(float(r[0])) <= iteration]
+        with path.open("w", newline="") as f:
+            csv.writer(f, lineterminator="\n").writerows(rows)
+
+
 # --- real futures (predictor targets) ------------------------------------------------------------
 
 
@@ -143,8 +216,10 @@ def closed_loop_scalars(batch: TensorDict, reward_name: str) -> dict[str, float]
 # --- the trainer ---------------------------------------------------------------------------------
 
 
-class FineTuner:
+class FineTuner(Checkpointed):
     """Algorithm 1 for ``cfg`` from the pre-trained planner and predictor, in ``run_dir``."""
+
+    checkpoint_name, checkpoint_version = CHECKPOINT, CHECKPOINT_VERSION
 
     def __init__(self, cfg: DictConfig, pre: Pretrained, run_dir: Path, progress: bool = True) -> None:
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
@@ -180,10 +255,6 @@ class FineTuner:
 
     # --- checkpoints ---
 
-    @property
-    def checkpoint_path(self) -> Path:
-        return self.run_dir / CHECKPOINT
-
     def state(self, iteration: int, metrics: dict) -> dict:
         value_net = getattr(self.loss, "value_net", None)
         return {
@@ -192,26 +263,14 @@ class FineTuner:
             "planner": self.planner.state_dict(), "predictor": self.predictor.state_dict(),
             "value_net": value_net.state_dict() if value_net is not None else None,
             "opt": self.opt.state_dict(), "pred_opt": self.pred_opt.state_dict() if self.pred_opt else None,
-            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
+            "rng": rng_state(),
         }
-
-    def save(self, iteration: int, metrics: dict) -> None:
-        state = self.state(iteration, metrics)
-        atomic_write(self.checkpoint_path, lambda p: torch.save(state, p))
 
     def load(self) -> dict | None:
         """Restore the last complete iteration from the run folder, if there is one."""
-        path = self.checkpoint_path
-        if not path.exists():
+        ckpt = self.read()
+        if ckpt is None:
             return None
-        try:
-            ckpt = torch.load(path, weights_only=False)
-        except Exception as err:  # noqa: BLE001
-            raise RuntimeError(f"{path} is not a readable fine-tuning checkpoint ({err}); move it away to start "
-                               "this run afresh") from err
-        if ckpt.get("version") != CHECKPOINT_VERSION or ckpt.get("key") != run_key(self.cfg):
-            raise RuntimeError(f"{path} belongs to a run with another config: use a new run folder "
-                               "(hydra.run.dir=...) or the overrides that made it")
         self.planner.load_state_dict(ckpt["planner"])
         self.predictor.load_state_dict(ckpt["predictor"])
         if ckpt["value_net"] is not None:
@@ -219,20 +278,8 @@ class FineTuner:
         self.opt.load_state_dict(ckpt["opt"])
         if self.pred_opt is not None and ckpt["pred_opt"] is not None:
             self.pred_opt.load_state_dict(ckpt["pred_opt"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        np.random.set_state(ckpt["rng"]["numpy"])
-        random.setstate(ckpt["rng"]["python"])
+        restore_rng(ckpt["rng"])
         return ckpt
-
-    def _truncate_scalars(self, iteration: int) -> None:
-        """Drop CSV rows logged after the checkpoint (an iteration that did not complete; all of them for
-        a run that starts afresh), keeping the logger's ``\n`` line endings."""
-        folder = self.run_dir / "finetune" / "scalars"
-        for path in folder.glob("*.csv") if folder.exists() else []:
-            with path.open(newline="") as f:
-                rows = [r for r in csv.reader(f) if r and int(float(r[0])) <= iteration]
-            with path.open("w", newline="") as f:
-                csv.writer(f, lineterminator="\n").writerows(rows)
 
     # --- one iteration ---
 
@@ -303,12 +350,7 @@ class FineTuner:
             for _ in range(math.ceil(len(rows) / bs)):
                 mb = rb.sample()
                 terms = self.loss(mb)
-                total = 0.0
-                for key, value in terms.items():
-                    if not torch.isfinite(value).all():
-                        raise NonFiniteLossError(f"{key} is {value.item()}")
-                    if key.startswith("loss_"):
-                        total = total + value
+                total = total_loss(terms)
                 self.opt.zero_grad(set_to_none=True)
                 total.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(self.params, float(self.cfg.algo.max_grad_norm))
@@ -351,7 +393,7 @@ class FineTuner:
             return FineTuned(self.planner, self.predictor, value_net, metrics)
         if start:
             log.info("resuming after iteration %d of %d from %s", start, iterations, self.checkpoint_path)
-        self._truncate_scalars(start)  # rows of an attempt that did not reach a checkpoint
+        truncate_scalars(self.run_dir, start)  # rows of an attempt that did not reach a checkpoint
         probe = ProbeSet.from_cfg(self.cfg, self.ref_planner)  # built only when there are iterations to measure
         self.logger = CSVLogger(exp_name="finetune", log_dir=str(self.run_dir))
         bar = tqdm(range(start, iterations), desc=f"fine-tuning ({self.cfg.algo.name})", unit="iter",
