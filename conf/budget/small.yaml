@@ -21,9 +21,9 @@ eval:
   episodes: 50            # shared by every row of a seed (the same evaluation seeds): paired comparisons
   duration: 40.0
   torch_episodes: 200         # on world=torch (its episodes side by side): the first of the same seeds
-frea:                    # algo=frea's own stages (forsim.frea), sized to stay within minutes on a laptop
+frea:                    # algo=frea's own stages (forsim.frea): what is left of ~10 min once the evaluation above ran
   feasibility:
-    steps: 800            # decision steps of AV transitions logged for the feasibility model
-    updates: 2000         # Q_h / V_h optimiser steps (batch 1024)
-  iterations: 6
-  steps_per_iteration: 512  # decision steps collected per PPO iteration (FREA's buffer: 2048 transitions)
+    steps: 300            # decision steps of AV transitions logged for the feasibility model
+    updates: 1000         # Q_h / V_h optimiser steps (batch 1024)
+  iterations: 4
+  steps_per_iteration: 256  # decision steps collected per PPO iteration (FREA's buffer: 2048 transitions)

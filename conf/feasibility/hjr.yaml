@@ -9,6 +9,7 @@ safe: -1.0              # h elsewhere
 state_neighbours: 2     # V_h / Q_h state: the AV and its 2 nearest vehicles, 6 numbers each (18)
 radius: 25.0            # [m] logged transitions are kept when a vehicle is this close to the AV
 hidden: [64, 64]        # Q_h (twin) and V_h MLP widths
+init_safe: true         # output biases start at `safe` (forsim.frea.feasibility.FeasibilityModel); false: torch's init, as FREA
 gamma: 0.98
 tau: 0.005              # Polyak step of the target Q_h
 expectile: 0.9          # weight of V_h above the target Q_h (0.1 below)

@@ -15,7 +15,9 @@ Where the port differs from FREA's CARLA: ``s`` is :func:`forsim.frea.observatio
 Scene (18 numbers) and ``a`` the AV's (acceleration [m/s^2], steering [rad]) command in the first frame of
 the decision step (CARLA's AV has 3 controls: throttle, steer, brake); a transition is one decision step
 (``env.decision_period``, 0.5 s by default), not CARLA's 0.1 s tick. As in FREA's code ``h`` is the
-constraint recorded with the transition, i.e. of the state it leads to.
+constraint recorded with the transition, i.e. of the state it leads to. With ``feasibility.init_safe`` the
+networks' outputs start at the safe ``h`` instead of near 0 (:class:`FeasibilityModel`): the laptop
+budgets train thousands of updates, not FREA's 2M.
 
 Inputs ``[b, 18]`` states, ``[b, 2]`` actions; outputs ``[b, 1]``.
 """
@@ -73,14 +75,21 @@ class FeasibilityModel(nn.Module):
     """Twin ``Q_h``, its target copy, and ``V_h`` (MLPs of ``hidden`` widths, ReLU).
 
     ``value(s [b, S]) -> [b, 1]``; ``q(s, a [b, A]) -> ([b, 1], [b, 1])``; ``target_q_max`` the
-    target copy's larger Q."""
+    target copy's larger Q. ``init_value``: the output layers' initial bias (None: torch's default init).
+    The safe ``h`` (-1) is the fixed point of a state that never reaches a violation; from torch's init
+    (outputs near 0, just around the LFR's boundary) the target's ``gamma max(h, V_h(s'))`` takes it there
+    at a rate of ``1 - gamma`` per sweep, which FREA's 2M offline updates afford and a laptop budget does not."""
 
-    def __init__(self, state_dim: int, action_dim: int, hidden: Sequence[int] = (64, 64)):
+    def __init__(self, state_dim: int, action_dim: int, hidden: Sequence[int] = (64, 64),
+                 init_value: float | None = None):
         super().__init__()
         self.state_dim, self.action_dim, self.hidden = int(state_dim), int(action_dim), tuple(hidden)
         self.q1 = mlp(state_dim + action_dim, hidden, 1)
         self.q2 = mlp(state_dim + action_dim, hidden, 1)
         self.v = mlp(state_dim, hidden, 1)
+        if init_value is not None:
+            for net in (self.q1, self.q2, self.v):
+                nn.init.constant_(net[-1].bias, float(init_value))
         self.q1_target = copy.deepcopy(self.q1).requires_grad_(False)
         self.q2_target = copy.deepcopy(self.q2).requires_grad_(False)
 
@@ -193,7 +202,8 @@ def train_feasibility(cfg: Any, data: TensorDict, progress: bool = False) -> tup
     if len(data) == 0:
         raise ValueError("feasibility: no logged AV transition has a vehicle within "
                          f"algo.feasibility.radius={f.radius} m; raise budget.frea.feasibility.steps")
-    model = FeasibilityModel(data["state"].shape[-1], data["action"].shape[-1], tuple(f.hidden))
+    model = FeasibilityModel(data["state"].shape[-1], data["action"].shape[-1], tuple(f.hidden),
+                             float(f.safe) if f.init_safe else None)
     make_opt = instantiate(f.optimizer)
     q_opt = make_opt([*model.q1.parameters(), *model.q2.parameters()])
     v_opt = make_opt(model.v.parameters())

@@ -29,12 +29,10 @@ from __future__ import annotations
 
 import logging
 import math
-import random
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig
@@ -45,9 +43,16 @@ from torchrl.objectives import ValueEstimators
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
-from forsim.cache import atomic_write
 from forsim.envs.highway import GROUP, make_env
-from forsim.finetune import NonFiniteLossError, collection_seed, run_key
+from forsim.finetune import (
+    Checkpointed,
+    collection_seed,
+    restore_rng,
+    rng_state,
+    run_key,
+    total_loss,
+    truncate_scalars,
+)
 from forsim.frea.feasibility import FeasibilityModel
 from forsim.frea.observation import AV_ROW, av_observation, av_violates, boxes_within, cbv_observation, goal_point
 from forsim.frea.policy import FREAPolicy, collect, make_actor, make_critic
@@ -80,8 +85,10 @@ def hits_av(scene: Scene, rows: torch.Tensor, collision: torch.Tensor, av_crashe
     return collision & av_crashed[:, None] & near & (rows >= 0)
 
 
-class FREATrainer:
+class FREATrainer(Checkpointed):
     """PPO for FREA's CBV policy with ``cfg`` and a trained ``feasibility`` model, in ``run_dir``."""
+
+    checkpoint_name, checkpoint_version = CHECKPOINT, CHECKPOINT_VERSION
 
     def __init__(self, cfg: DictConfig, feasibility: FeasibilityModel, run_dir: Path, progress: bool = True):
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
@@ -107,33 +114,21 @@ class FREATrainer:
 
     # --- checkpoints ---
 
-    @property
-    def checkpoint_path(self) -> Path:
-        return self.run_dir / CHECKPOINT
-
-    def save(self, iteration: int, metrics: dict) -> None:
-        state = {"version": CHECKPOINT_VERSION, "key": run_key(self.cfg), "iteration": iteration, "metrics": metrics,
-                 "actor": self.actor.state_dict(), "critic": self.critic.state_dict(), "opt": self.opt.state_dict(),
-                 "sched": self.sched.state_dict(),
-                 "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}}
-        atomic_write(self.checkpoint_path, lambda p: torch.save(state, p))
+    def state(self, iteration: int, metrics: dict) -> dict:
+        return {"version": CHECKPOINT_VERSION, "key": run_key(self.cfg), "iteration": iteration, "metrics": metrics,
+                "actor": self.actor.state_dict(), "critic": self.critic.state_dict(), "opt": self.opt.state_dict(),
+                "sched": self.sched.state_dict(), "rng": rng_state()}
 
     def load(self) -> dict | None:
         """Restore the last complete iteration from the run folder, if there is one."""
-        path = self.checkpoint_path
-        if not path.exists():
+        ckpt = self.read()
+        if ckpt is None:
             return None
-        ckpt = torch.load(path, weights_only=False)
-        if ckpt.get("version") != CHECKPOINT_VERSION or ckpt.get("key") != run_key(self.cfg):
-            raise RuntimeError(f"{path} belongs to a run with another config: use a new run folder "
-                               "(hydra.run.dir=...) or the overrides that made it")
         self.actor.load_state_dict(ckpt["actor"])
         self.critic.load_state_dict(ckpt["critic"])
         self.opt.load_state_dict(ckpt["opt"])
         self.sched.load_state_dict(ckpt["sched"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        np.random.set_state(ckpt["rng"]["numpy"])
-        random.setstate(ckpt["rng"]["python"])
+        restore_rng(ckpt["rng"])
         return ckpt
 
     # --- one iteration ---
@@ -216,12 +211,7 @@ class FREATrainer:
         count = 0
         for _ in range(int(a.epochs) * math.ceil(len(rows) / bs)):
             terms = self.loss(rb.sample())
-            total = 0.0
-            for key, value in terms.items():
-                if not torch.isfinite(value).all():
-                    raise NonFiniteLossError(f"{key} is {value.item()}")
-                if key.startswith("loss_"):
-                    total = total + value
+            total = total_loss(terms)
             self.opt.zero_grad(set_to_none=True)
             total.backward()
             # Actor and critic are clipped apart, as FREA's two optimisers are.
@@ -245,6 +235,7 @@ class FREATrainer:
             log.info("run folder %s is already complete (%d FREA iterations): not training again", self.run_dir,
                      iterations)
             return self.greedy_policy()
+        truncate_scalars(self.run_dir, start)  # rows of an attempt that did not reach a checkpoint
         self.logger = CSVLogger(exp_name="finetune", log_dir=str(self.run_dir))
         bar = tqdm(range(start, iterations), desc="FREA PPO", unit="iter", initial=start, total=iterations,
                    disable=not self.progress)
