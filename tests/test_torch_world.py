@@ -291,3 +291,24 @@ def test_batched_cbv_selection_is_cbv_selectors_world_by_world():
         one.fill(xy[e, 0], 0.0, vel[e, 0], ids, xy[e], vel[e], available[e], skip=f)
         assert freed[e].tolist() == f.tolist()
         assert slots[e].tolist() == one.slots.tolist(), e
+
+
+def test_torchrl_collector_collects_from_every_world_at_once():
+    """A TorchRL Collector on BatchedTrafficEnv: batches [E, steps], each world resetting on its own when its
+    episode ends (3 s episodes, 8 decision steps of 0.5 s: one reset per world)."""
+    from torchrl.collectors import Collector
+
+    from forsim.envs.batched import make_batched_env
+    from forsim.models.planner import Planner
+    from forsim.policy import TrafficPolicy
+
+    cfg = compose_cfg("world=torch", "env.duration=3")
+    env = make_batched_env(cfg, batch=3, seed=3)
+    policy = TrafficPolicy(Planner.from_cfg(cfg.model).eval(), cfg.model, mode="sample")
+    collector = Collector(env, policy, frames_per_batch=3 * 8, total_frames=3 * 8, auto_register_policy_transforms=False)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.batch_size == (3, 8)
+    assert batch["next", "done"][..., 0].sum(1).tolist() == [1, 1, 1]
+    assert batch["next", "agents", "reward"].shape == (3, 8, 2, 1)
+    assert batch["agents", "mask"].any()
