@@ -39,7 +39,7 @@ from omegaconf import DictConfig
 from forsim.config import CONFIG_NAME, CONFIG_PATH, ConfigError, check_overrides, register, validate
 
 log = logging.getLogger("forsim")
-DESCRIBED_GROUPS = ("env", "model", "algo", "rollout", "others", "reward", "budget")
+DESCRIBED_GROUPS = ("env", "world", "model", "algo", "rollout", "others", "reward", "budget")
 
 
 def seed_everything(seed: int) -> None:
