@@ -171,6 +171,11 @@ def build_demos(
                 bar.update()
             episodes = [f.result() for f in futures]
     bar.close()
+    return join_episodes(episodes)
+
+
+def join_episodes(episodes: list[dict | None]) -> TensorDict:
+    """The ``[S]`` TensorDict of the logs of every episode (:func:`_episode_logs`'s dicts; None: nothing recorded)."""
     parts = [e for e in episodes if e is not None]
     if not parts:
         raise RuntimeError("no decision step was recorded: every episode ended at its first frame")
@@ -179,6 +184,69 @@ def build_demos(
     S = len(joined["episode"])
     return TensorDict(scene=Scene(**scene, batch_size=[S]), **{k: torch.from_numpy(v) for k, v in joined.items()},
                       batch_size=[S])
+
+
+def batched_episode_logs(env_cfg: Any, seeds: Sequence[int], duration: float, horizon: int, batch: int,
+                         device: str = "cpu", dtype: str = "float32", progress: bool = True) -> list[dict | None]:
+    """:func:`_episode_logs` of every seed, played ``batch`` at a time on the batched world (``world=torch``,
+    the world's own drivers: ``demos=matched``). Each world records as ``_episode`` does: a Scene at every
+    decision frame before ``duration`` until its AV crashes or leaves the road, every frame's vehicle states
+    until then (or ``horizon`` frames past the last decision frame); the worlds that are over keep stepping
+    unrecorded until the batch's last one is."""
+    from forsim.envs.torch_world import DTYPES, TorchWorld
+
+    out: list[dict | None] = []
+    bar = tqdm(total=len(seeds), desc="driving logs (torch)", unit="episode", disable=not progress)
+    for start in range(0, len(seeds), batch):
+        chunk = [int(s) for s in seeds[start:start + batch]]
+        world = TorchWorld(env_cfg, batch=len(chunk), device=device, dtype=DTYPES[dtype], duration=duration)
+        world.reset(chunk)
+        out += _batched_episodes(world, chunk, list(range(start, start + len(chunk))), duration, horizon)
+        bar.update(len(chunk))
+    bar.close()
+    return out
+
+
+def _batched_episodes(world, seeds: list[int], episodes: list[int], duration: float, horizon: int) -> list[dict | None]:
+    """The logs of one batch of worlds just reset on ``seeds`` (:func:`batched_episode_logs`)."""
+    E, fpd = len(seeds), world.frames_per_decision
+    record_end = round(duration / world.dt)
+    end = ((record_end - 1) // fpd) * fpd + horizon  # the last frame an episode that never fails records
+    failed_at = np.full(E, end, np.int64)  # the frame each world stops at (its AV failed, or the end)
+    scenes, scene_frames, states, alive = [], [], [], []
+    for frame in range(end + 1):
+        t = world.traffic
+        failed = (t.crashed[:, 0] | ~world.av_on_road()).cpu().numpy() & (failed_at == end) & (frame < end)
+        failed_at[failed] = frame
+        states.append(world.rows().cpu().numpy())
+        alive.append(t.alive.cpu().numpy())
+        if frame % fpd == 0 and frame < record_end and (frame < failed_at).any():
+            scenes.append(world.scene().cpu())
+            scene_frames.append(frame)
+        if frame == end or (failed_at <= frame).all():
+            break
+        world.step_frame()
+    traj, traj_valid = np.stack(states), np.stack(alive)  # [frames, E, N, F], [frames, E, N]
+    out = []
+    for e in range(E):
+        keep = [k for k, f in enumerate(scene_frames) if f < failed_at[e]]
+        if not keep:
+            out.append(None)
+            continue
+        n_frames = failed_at[e] + 1
+        scene_list = [scenes[k][e] for k in keep]
+        step_frames = np.array([scene_frames[k] for k in keep], dtype=np.int64)
+        future, valid = _futures(scene_list, step_frames,
+                                 [(np.flatnonzero(traj_valid[f, e]), traj[f, e, traj_valid[f, e]])
+                                  for f in range(n_frames)], horizon)
+        stacked, S = torch.stack(scene_list), len(scene_list)
+        out.append({
+            "scene": {name: getattr(stacked, name).numpy() for name in _scene_fields()},
+            "future": future, "future_valid": valid,
+            "episode": np.full(S, episodes[e], np.int64), "step": step_frames // fpd,
+            "seed": np.full(S, seeds[e], np.int64),
+        })
+    return out
 
 
 # --- cache ------------------------------------------------------------------------------------------
@@ -194,7 +262,19 @@ def demos_key(cfg: Any) -> dict:
         "demos": to_plain(cfg.budget.demos),
         "horizon": int(cfg.model.horizon),
         "seed": int(cfg.seed),
+        **({"world": {"name": "torch", "dtype": str(cfg.world.dtype)}} if batched_logs(cfg) else {}),
     }
+
+
+def batched_logs(cfg: Any) -> bool:
+    """The driving logs are built on the batched world: ``world=torch`` and the world's own drivers on its own
+    road (``demos=matched``). Other domains (``demos=human``: drivers with reaction times and lane wander) are
+    played by highway-env."""
+    from omegaconf import OmegaConf
+
+    domain = cfg.get("demos") or {}
+    return (OmegaConf.select(cfg, "world.name") == "torch" and not domain.get("road")
+            and not domain.get("drivers"))
 
 
 def demos_path(cfg: Any) -> Path:
@@ -281,6 +361,10 @@ def load_or_build_demos(cfg: Any, progress: bool = True) -> TensorDict:
         seeds = episode_seeds("train", key["seed"], int(demos["episodes"]))
         log.info("building driving logs (demos=%s): %d episodes of %.0f s", key["domain"]["name"], len(seeds),
                  demos["duration"])
+        if "world" in key:
+            return join_episodes(batched_episode_logs(
+                cfg.env, seeds, float(demos["duration"]), key["horizon"], int(cfg.world.batch),
+                device=str(cfg.get("device", "cpu")), dtype=key["world"]["dtype"], progress=progress))
         return build_demos(cfg.env, seeds, float(demos["duration"]), key["horizon"], progress=progress,
                            domain=key["domain"], workers=process_workers(cfg, len(seeds)))
 

@@ -312,3 +312,25 @@ def test_torchrl_collector_collects_from_every_world_at_once():
     assert batch["next", "done"][..., 0].sum(1).tolist() == [1, 1, 1]
     assert batch["next", "agents", "reward"].shape == (3, 8, 2, 1)
     assert batch["agents", "mask"].any()
+
+
+def test_matched_driving_logs_built_on_the_batched_world_are_highway_envs():
+    """demos=matched on world=torch: 3 episodes played 2 at a time give build_demos' logs (float64 world), and the
+    logs' cache key names the world that built them (demos=human stays with highway-env)."""
+    from forsim.demos import batched_episode_logs, batched_logs, build_demos, demos_key, join_episodes
+
+    cfg = compose_cfg("demos=matched")
+    seeds, horizon = [5, 6, 7], int(cfg.model.horizon)
+    expected = build_demos(cfg.env, seeds, 6.0, horizon, progress=False)
+    got = join_episodes(batched_episode_logs(cfg.env, seeds, 6.0, horizon, batch=2, dtype="float64", progress=False))
+    assert got.batch_size == expected.batch_size
+    for key in ("future_valid", "episode", "step", "seed"):
+        assert torch.equal(got[key], expected[key]), key
+    assert torch.allclose(got["future"], expected["future"], atol=1e-4)
+    for name in ("agents", "lanes", "lane_s0"):
+        assert torch.allclose(getattr(got["scene"], name), getattr(expected["scene"], name), atol=1e-4), name
+    for name in ("agent_valid", "role", "agent_id", "lane_valid", "agent_route"):
+        assert torch.equal(getattr(got["scene"], name), getattr(expected["scene"], name)), name
+    torch_cfg = compose_cfg("demos=matched", "world=torch")
+    assert batched_logs(torch_cfg) and demos_key(torch_cfg)["world"] == {"name": "torch", "dtype": "float32"}
+    assert not batched_logs(compose_cfg("world=torch")) and "world" not in demos_key(cfg)

@@ -251,11 +251,16 @@ class TorchWorld:
 
     # --- export ---------------------------------------------------------------------------------------
 
+    def rows(self) -> torch.Tensor:
+        """``[E, N, F]`` float32: every vehicle's current ``AgentFeature`` row (``World.state``'s rows)."""
+        t = self.traffic
+        return torch.stack((t.x, t.y, t.yaw, t.speed, torch.full_like(t.x, VEHICLE_LENGTH),
+                            torch.full_like(t.x, VEHICLE_WIDTH), t.acc, t.steer), -1).float()
+
     def _record(self, envs: torch.Tensor | None = None) -> None:
         """Write the current frame of worlds ``envs`` (default all) into the history ring buffer."""
         t = self.traffic
-        rows = torch.stack((t.x, t.y, t.yaw, t.speed, torch.full_like(t.x, VEHICLE_LENGTH),
-                            torch.full_like(t.x, VEHICLE_WIDTH), t.acc, t.steer), -1).float()
+        rows = self.rows()
         envs = torch.arange(self.E, device=self.device) if envs is None else envs
         slot = self.frame[envs] % self.history
         self._hist[slot, envs] = rows[envs]
