@@ -187,19 +187,25 @@ def join_episodes(episodes: list[dict | None]) -> TensorDict:
 
 
 def batched_episode_logs(env_cfg: Any, seeds: Sequence[int], duration: float, horizon: int, batch: int,
-                         device: str = "cpu", dtype: str = "float32", progress: bool = True) -> list[dict | None]:
+                         device: str = "cpu", dtype: str = "float32", progress: bool = True,
+                         domain: Any = None) -> list[dict | None]:
     """:func:`_episode_logs` of every seed, played ``batch`` at a time on the batched world (``world=torch``,
     the world's own drivers: ``demos=matched``). Each world records as ``_episode`` does: a Scene at every
     decision frame before ``duration`` until its AV crashes or leaves the road, every frame's vehicle states
     until then (or ``horizon`` frames past the last decision frame); the worlds that are over keep stepping
-    unrecorded until the batch's last one is."""
+    unrecorded until the batch's last one is. ``domain``: ``cfg.demos`` (None: the world's own drivers)."""
     from forsim.envs.torch_world import DTYPES, TorchWorld
+
+    env = to_plain(env_cfg)
+    frames = ((round(duration / float(env["dt"])) - 1) // round(float(env["decision_period"]) / float(env["dt"])) + 1) \
+        * round(float(env["decision_period"]) / float(env["dt"])) + horizon + 1
 
     out: list[dict | None] = []
     bar = tqdm(total=len(seeds), desc="driving logs (torch)", unit="episode", disable=not progress)
     for start in range(0, len(seeds), batch):
         chunk = [int(s) for s in seeds[start:start + batch]]
-        world = TorchWorld(env_cfg, batch=len(chunk), device=device, dtype=DTYPES[dtype], duration=duration)
+        world = TorchWorld(env_cfg, batch=len(chunk), device=device, dtype=DTYPES[dtype], duration=duration,
+                           domain=None if domain is None else to_plain(domain), max_frames=frames)
         world.reset(chunk)
         out += _batched_episodes(world, chunk, list(range(start, start + len(chunk))), duration, horizon)
         bar.update(len(chunk))
@@ -267,14 +273,11 @@ def demos_key(cfg: Any) -> dict:
 
 
 def batched_logs(cfg: Any) -> bool:
-    """The driving logs are built on the batched world: ``world=torch`` and the world's own drivers on its own
-    road (``demos=matched``). Other domains (``demos=human``: drivers with reaction times and lane wander) are
-    played by highway-env."""
+    """The driving logs are built on the batched world: ``world=torch`` (which validates that it models the
+    scenario), with either domain (``demos=human``'s drawn roads and drivers, or the world's own)."""
     from omegaconf import OmegaConf
 
-    domain = cfg.get("demos") or {}
-    return (OmegaConf.select(cfg, "world.name") == "torch" and not domain.get("road")
-            and not domain.get("drivers"))
+    return OmegaConf.select(cfg, "world.name") == "torch"
 
 
 def demos_path(cfg: Any) -> Path:
@@ -364,7 +367,8 @@ def load_or_build_demos(cfg: Any, progress: bool = True) -> TensorDict:
         if "world" in key:
             return join_episodes(batched_episode_logs(
                 cfg.env, seeds, float(demos["duration"]), key["horizon"], int(cfg.world.batch),
-                device=str(cfg.get("device", "cpu")), dtype=key["world"]["dtype"], progress=progress))
+                device=str(cfg.get("device", "cpu")), dtype=key["world"]["dtype"], progress=progress,
+                domain=key["domain"]))
         return build_demos(cfg.env, seeds, float(demos["duration"]), key["horizon"], progress=progress,
                            domain=key["domain"], workers=process_workers(cfg, len(seeds)))
 

@@ -314,15 +314,20 @@ def test_torchrl_collector_collects_from_every_world_at_once():
     assert batch["agents", "mask"].any()
 
 
-def test_matched_driving_logs_built_on_the_batched_world_are_highway_envs():
-    """demos=matched on world=torch: 3 episodes played 2 at a time give build_demos' logs (float64 world), and the
-    logs' cache key names the world that built them (demos=human stays with highway-env)."""
+@pytest.mark.parametrize("demos", ["matched", "human"])
+def test_driving_logs_built_on_the_batched_world_are_highway_envs(demos: str):
+    """The driving logs on world=torch: 3 episodes played 2 at a time give build_demos' logs (float64 world), for the
+    world's own drivers and for demos=human's drawn roads (2-5 lanes, 10-40 vehicles) and drivers (parameters,
+    reaction times, lane wander); the logs' cache key names the world that built them."""
+    from forsim.config import to_plain
     from forsim.demos import batched_episode_logs, batched_logs, build_demos, demos_key, join_episodes
 
-    cfg = compose_cfg("demos=matched")
+    cfg = compose_cfg(f"demos={demos}")
+    domain = to_plain(cfg.demos)
     seeds, horizon = [5, 6, 7], int(cfg.model.horizon)
-    expected = build_demos(cfg.env, seeds, 6.0, horizon, progress=False)
-    got = join_episodes(batched_episode_logs(cfg.env, seeds, 6.0, horizon, batch=2, dtype="float64", progress=False))
+    expected = build_demos(cfg.env, seeds, 6.0, horizon, progress=False, domain=domain)
+    got = join_episodes(batched_episode_logs(cfg.env, seeds, 6.0, horizon, batch=2, dtype="float64", progress=False,
+                                             domain=domain))
     assert got.batch_size == expected.batch_size
     for key in ("future_valid", "episode", "step", "seed"):
         assert torch.equal(got[key], expected[key]), key
@@ -331,6 +336,6 @@ def test_matched_driving_logs_built_on_the_batched_world_are_highway_envs():
         assert torch.allclose(getattr(got["scene"], name), getattr(expected["scene"], name), atol=1e-4), name
     for name in ("agent_valid", "role", "agent_id", "lane_valid", "agent_route"):
         assert torch.equal(getattr(got["scene"], name), getattr(expected["scene"], name)), name
-    torch_cfg = compose_cfg("demos=matched", "world=torch")
+    torch_cfg = compose_cfg(f"demos={demos}", "world=torch")
     assert batched_logs(torch_cfg) and demos_key(torch_cfg)["world"] == {"name": "torch", "dtype": "float32"}
-    assert not batched_logs(compose_cfg("world=torch")) and "world" not in demos_key(cfg)
+    assert "world" not in demos_key(cfg)

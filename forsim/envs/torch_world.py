@@ -33,6 +33,7 @@ import torch
 from gymnasium.utils import seeding
 
 from forsim.config import to_plain
+from forsim.envs.world import draw
 from forsim.scene import MAX_BRANCHES, N_AGENT_FEATURES, ROLE_AV, ROLE_BACKGROUND, ROLE_CBV, ROLE_PAD, ROUTE_LANES, \
     AgentFeature, Scene
 from forsim.sim.bicycle import VEHICLE_LENGTH, VEHICLE_WIDTH
@@ -112,6 +113,90 @@ def spawn_highway(seed: int, config: Mapping, capacity: int) -> dict[str, np.nda
     return out
 
 
+def _largest(spec: Any) -> float:
+    """The largest value a ``conf/demos`` distribution (or a constant) can draw (capacities of the worlds)."""
+    if not isinstance(spec, Mapping):
+        return float(spec)
+    if spec["dist"] == "choice":
+        return float(max(spec["values"]))
+    return float(spec["high"])
+
+
+class HumanDrivers:
+    """The driving logs' ``HumanDriver`` (``forsim.envs.world``) for every vehicle of ``E`` worlds: its drawn
+    IDM/MOBIL parameters (set on the :class:`Traffic` driver fields), the reaction time (the acceleration applied
+    is the IDM's command of ``reaction_frames`` acts earlier, the first command before that) and the lane wander
+    (an Ornstein-Uhlenbeck offset of the lateral controller's aim, advanced once per act). The wander's normal
+    draws come from each vehicle's own generator as ``World``'s (``rng.spawn``), drawn for the whole episode at
+    reset, so the same seed drives the same way in both worlds."""
+
+    def __init__(self, E: int, N: int, spec: Mapping, dt: float, frames: int, dtype, device):
+        from forsim.envs.world import DRIVER_PARAMETERS
+
+        self.spec, self.dt, self.frames = spec, dt, frames
+        self.max_delay = int(round(_largest(spec["reaction_time"]) / dt))
+        zeros = torch.zeros(E, N, dtype=dtype, device=device)
+        self.wander, self.keep, self.scale, self.first = zeros.clone(), zeros.clone(), zeros.clone(), zeros.clone()
+        self.delay = torch.zeros(E, N, dtype=torch.int64, device=device)
+        self.acts = torch.zeros(E, N, dtype=torch.int64, device=device)
+        self.commands = torch.zeros(E, N, self.max_delay + 1, dtype=dtype, device=device)
+        self.noise = torch.zeros(E, N, frames, dtype=dtype, device=device)
+        self.parameters = DRIVER_PARAMETERS
+
+    def draw(self, rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
+        """``World.reset``'s draws for ``n`` vehicles from the episode's generator: parameters, then noise streams."""
+        from forsim.envs.world import draw_drivers
+
+        drivers = draw_drivers(self.spec, rng, n)
+        out = {name: np.array([d[name] for d in drivers]) for name in self.parameters}
+        out["noise"] = np.stack([g.standard_normal(self.frames) for g in rng.spawn(n)])
+        return out
+
+    def reset(self, traffic: Traffic, envs: torch.Tensor, drawn: list[dict[str, np.ndarray]]) -> None:
+        """Give the vehicles of worlds ``envs`` their drawn drivers (``HumanDriver.drive_like``)."""
+        from forsim.sim.bicycle import VEHICLE_LENGTH as LENGTH
+
+        for e, d in zip(envs.tolist(), drawn, strict=True):
+            n = len(d["desired_speed"])
+
+            def put(field, values):
+                field[e, :n] = torch.as_tensor(values, dtype=field.dtype, device=field.device)
+
+            put(traffic.target_speed, d["desired_speed"])
+            put(traffic.time_wanted, d["time_headway"])
+            put(traffic.distance_wanted, d["minimum_gap"] + LENGTH)
+            put(traffic.comfort_acc_max, d["max_acceleration"])
+            put(traffic.comfort_acc_min, -d["comfortable_deceleration"])
+            put(traffic.politeness, d["politeness"])
+            put(traffic.min_acc_gain, d["lane_change_threshold"])
+            traffic.delta[e] = DEFAULT_DRIVER["delta"]  # HumanDriver.create_from keeps IDMVehicle's class DELTA
+            put(self.delay, np.round(d["reaction_time"] / self.dt))
+            keep = np.exp(-self.dt / d["wander_time"])
+            put(self.keep, keep)
+            put(self.scale, d["lateral_wander"] * np.sqrt(1.0 - keep**2))
+            put(self.noise, d["noise"])
+        for field in (self.wander, self.acts, self.first, self.commands):
+            field[envs] = 0
+
+    def wander_step(self, acting: torch.Tensor) -> torch.Tensor:
+        """Advance the acting vehicles' wander one act (``HumanDriver.lateral_wander``); returns it ``[E, N]`` [m]."""
+        noise = self.noise.gather(2, self.acts.clamp(max=self.frames - 1)[..., None])[..., 0]
+        self.wander = torch.where(acting, self.keep * self.wander + self.scale * noise, self.wander)
+        return self.wander
+
+    def react(self, command: torch.Tensor, acting: torch.Tensor) -> torch.Tensor:
+        """The acceleration the acting vehicles apply: their command of ``delay`` acts ago (``HumanDriver.act``)."""
+        size = self.max_delay + 1
+        self.first = torch.where(acting & (self.acts == 0), command, self.first)
+        slot = (self.acts % size)[..., None]
+        self.commands.scatter_(2, slot, torch.where(acting, command, self.commands.gather(2, slot)[..., 0])[..., None])
+        back = self.acts - self.delay
+        past = self.commands.gather(2, (back % size)[..., None])[..., 0]
+        applied = torch.where(back >= 0, past, self.first)
+        self.acts = self.acts + acting.long()
+        return torch.where(acting, applied, command)
+
+
 class TorchWorld:
     """``E`` highway-env highway worlds in batched torch (module docstring).
 
@@ -122,16 +207,22 @@ class TorchWorld:
         device, dtype: where and in what precision the state lives (float64 to compare with highway-env).
         duration: episode length [s] (default ``env_cfg.duration``).
         pad_points: export lanes with this many points (as ``World``).
+        domain: the driving logs' domain (``cfg.demos``, as ``World``'s): each episode draws its road keys and makes
+            every vehicle a :class:`HumanDrivers` driver; ``max_frames``: the frames an episode may run (default
+            ``duration / dt + 1``), for the drivers' noise.
     """
 
     def __init__(self, env_cfg: Any, batch: int, device: torch.device | str = "cpu",
-                 dtype: torch.dtype = torch.float32, duration: float | None = None, pad_points: int | None = None):
-        from forsim.envs.world import lane_points
+                 dtype: torch.dtype = torch.float32, duration: float | None = None, pad_points: int | None = None,
+                 domain: Mapping | None = None, max_frames: int | None = None):
+        from forsim.envs.world import _road_spec, lane_points
 
         cfg = to_plain(env_cfg)
         self.scenario = str(cfg.get("name") or cfg["scenario"])
         check_covered(self.scenario)
         self.config = dict(cfg.get("highway") or {})
+        domain = to_plain(domain) if domain is not None else {}
+        self.road_spec, self.driver_spec = _road_spec(domain, self.scenario) or {}, domain.get("drivers")
         self.E, self.device, self.dtype = int(batch), torch.device(device), dtype
         self.dt = float(cfg["dt"])
         self.frames_per_decision = round(float(cfg["decision_period"]) / self.dt)
@@ -142,8 +233,8 @@ class TorchWorld:
         self.spacing, self.crop_back = float(scene["lane_spacing"]), float(scene["crop_back"])
         self.points = lane_points(scene)
         self.pad_points = self.points if pad_points is None else int(pad_points)
-        self.lane_slots = max(int(self.config.get("lanes_count", 4)), 1)
-        self.capacity = int(self.config.get("vehicles_count", 0)) + 1
+        self.lane_slots = max(int(_largest(self.road_spec.get("lanes_count", self.config.get("lanes_count", 4)))), 1)
+        self.capacity = int(_largest(self.road_spec.get("vehicles_count", self.config.get("vehicles_count", 0)))) + 1
         E, N = self.E, self.capacity
         zeros = torch.zeros(E, N, dtype=dtype, device=self.device)
         lanes0 = torch.zeros(E, N, dtype=torch.int64, device=self.device)
@@ -168,6 +259,9 @@ class TorchWorld:
         self.overridden = false.clone()
         self._hist = torch.zeros(self.history, E, N, N_AGENT_FEATURES, dtype=torch.float32, device=self.device)
         self._hist_valid = torch.zeros(self.history, E, N, dtype=torch.bool, device=self.device)
+        frames = round(self.duration / self.dt) + 1 if max_frames is None else int(max_frames)
+        self.drivers = HumanDrivers(E, N, self.driver_spec, self.dt, frames, dtype, self.device) \
+            if self.driver_spec else None
 
     # --- episodes ---------------------------------------------------------------------------------------
 
@@ -179,9 +273,21 @@ class TorchWorld:
             raise ValueError(f"reset: {len(seeds)} seeds for {len(envs)} worlds")
         if not len(seeds):
             return
-        drawn = [spawn_highway(s, self.config, self.capacity) for s in seeds]
+        drawn, roads, drivers = [], [], []
+        for seed in seeds:
+            # World.reset's order of draws: the road (the domain's stream), highway-env's spawn, the drivers
+            rng = np.random.default_rng(seed)
+            config = {**self.config, **{key: draw(spec, rng) for key, spec in self.road_spec.items()}}
+            drawn.append(spawn_highway(seed, config, self.capacity))
+            roads.append(highway_road(int(config["lanes_count"]), self.lane_slots, self.dtype, self.device))
+            if self.drivers is not None:
+                drivers.append(self.drivers.draw(rng, int(drawn[-1]["alive"].sum())))
         stacked = {k: torch.as_tensor(np.stack([d[k] for d in drawn]), device=self.device) for k in drawn[0]}
         envs = envs.to(self.device)
+        for name in ("start", "direction", "length", "width", "speed_limit", "left", "right", "successor", "edge",
+                     "valid"):
+            field = getattr(self.road, name)
+            field[envs] = torch.as_tensor(np.stack([r[name] for r in roads]), device=self.device).to(field.dtype)
         t = self.traffic
         for name in ("x", "y", "yaw", "speed", "target_speed", "timer", "delta"):
             getattr(t, name)[envs] = stacked[name].to(getattr(t, name).dtype)
@@ -196,6 +302,8 @@ class TorchWorld:
         self.overridden[envs] = False
         self.frame[envs] = 0
         self.seeds[envs] = torch.as_tensor(seeds, device=self.device)
+        if self.drivers is not None:
+            self.drivers.reset(t, envs, drivers)
         self._hist[:, envs] = 0.0
         self._hist_valid[:, envs] = False
         self._record(envs)
@@ -237,7 +345,10 @@ class TorchWorld:
             t.target_lane = torch.where(handed_back, t.lane, t.target_lane)
             t.timer = torch.where(handed_back, torch.zeros_like(t.timer), t.timer)
         acting = t.alive & ~t.crashed & ~override
-        t, idm_acc, idm_steer = decide(t, self.road, acting)
+        wander = None if self.drivers is None else self.drivers.wander_step(acting)
+        t, idm_acc, idm_steer = decide(t, self.road, acting, wander)
+        if self.drivers is not None:
+            idm_acc = self.drivers.react(idm_acc, acting)
         # A crashed vehicle does not act: it keeps its last command (the bicycle's crash override applies).
         new_acc = torch.where(acting, idm_acc, t.acc)
         new_steer = torch.where(acting, idm_steer, t.steer)
