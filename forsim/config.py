@@ -190,6 +190,15 @@ def _torch_world_problems(get) -> list[str]:
         problems.append(f"world.batch={batch!r} must be a whole number >= 1 (worlds stepped at once)")
     if get("world.dtype") not in DTYPES:
         problems.append(f"world.dtype={get('world.dtype')!r}: one of {sorted(DTYPES)}")
+    worlds, steps = get("budget.finetune.torch_worlds"), get("budget.finetune.steps_per_iteration")
+    if worlds is not None and (isinstance(worlds, bool) or not isinstance(worlds, int) or worlds < 1):
+        problems.append(f"budget.finetune.torch_worlds={worlds!r} must be a whole number >= 1")
+    elif isinstance(worlds, int) and isinstance(steps, int) and steps % worlds:
+        problems.append(f"budget.finetune.steps_per_iteration={steps} is not a multiple of budget.finetune.torch_worlds="
+                        f"{worlds}: each world collects the same number of steps")
+    if get("algo.cbv_control") not in (None, "policy", "idm"):
+        problems.append(f"algo={get('algo.name')} drives the CBVs by {get('algo.cbv_control')!r} control, which world=torch "
+                        "does not model: use world=highway_env with it")
     return problems
 
 

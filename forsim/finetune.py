@@ -249,7 +249,13 @@ class FineTuner(Checkpointed):
             self.predictor.requires_grad_(True)
             self.pred_opt = make_optimizer(self.predictor.parameters())
         # The real step's reward: the algo's own (cfg.algo.step_reward, a reward config) or the run's.
-        self.env = make_env(cfg, reward=a.get("step_reward") or cfg.reward)
+        reward = a.get("step_reward") or cfg.reward
+        if OmegaConf.select(cfg, "world.name") == "torch":  # budget.finetune.torch_worlds worlds at once
+            from forsim.envs.batched import make_batched_env
+
+            self.env = make_batched_env(cfg, batch=int(cfg.budget.finetune.torch_worlds), reward=reward)
+        else:
+            self.env = make_env(cfg, reward=reward)
         self.policy = TrafficPolicy(self.old_planner, m, mode=a.get("act", "greedy"))
         self.logger: CSVLogger | None = None
 
@@ -297,7 +303,19 @@ class FineTuner(Checkpointed):
 
     def rows(self, batch: TensorDict) -> tuple[TensorDict, TensorDict]:
         """One row per (step, occupied slot) with the keys of ``forsim.algos``' data contract, and the
-        collected steps as driving logs (scene, real futures) for the predictor."""
+        collected steps as driving logs (scene, real futures) for the predictor. A batch of ``E`` worlds
+        (``world=torch``: ``[E, T]``) is each world's time-ordered window in turn, its rows' ``step`` indexing the
+        concatenated steps ``[E T]``."""
+        if batch.batch_dims == 2:
+            T = batch.batch_size[1]
+            parts = [self.window_rows(batch[e]) for e in range(batch.batch_size[0])]
+            for e, (rows, _) in enumerate(parts):
+                rows["step"] = rows["step"] + e * T
+            return torch.cat([r for r, _ in parts]), torch.cat([s for _, s in parts])
+        return self.window_rows(batch)
+
+    def window_rows(self, batch: TensorDict) -> tuple[TensorDict, TensorDict]:
+        """:meth:`rows` of one world's window ``[T]``."""
         T = batch.batch_size[0]
         a, nxt = batch[GROUP], batch["next", GROUP]
         n = a.batch_size[1]
@@ -412,7 +430,7 @@ class FineTuner(Checkpointed):
                                          f"{self.checkpoint_path}") from None
             scalars.update(probe.measure(self.planner))
             scalars.update(closed_loop_scalars(batch, self.env.reward_model.name))
-            scalars.update({"rows": len(rows), "time/steps_per_s": batch.batch_size[0] / t_collect,
+            scalars.update({"rows": len(rows), "time/steps_per_s": batch.numel() / t_collect,
                             "time/collect_s": t_collect, "time/advantage_s": t_rows,
                             "time/update_s": time.perf_counter() - t0 - t_collect - t_rows})
             if Need.GROUP_ADVANTAGE in self.needs:  # the forward simulation's returns of every candidate

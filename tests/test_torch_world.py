@@ -339,3 +339,20 @@ def test_driving_logs_built_on_the_batched_world_are_highway_envs(demos: str):
     torch_cfg = compose_cfg(f"demos={demos}", "world=torch")
     assert batched_logs(torch_cfg) and demos_key(torch_cfg)["world"] == {"name": "torch", "dtype": "float32"}
     assert "world" not in demos_key(cfg)
+
+
+def test_fine_tuning_collects_from_several_worlds_at_once(tiny_pretrained, cache_dir, tmp_path, one_thread):
+    """world=torch: an iteration collects budget.finetune.torch_worlds windows side by side; each row's step indexes
+    the concatenated steps, whose scene holds the row's CBV."""
+    from forsim.finetune import FineTuner
+
+    cfg = compose_cfg("budget=tiny", "world=torch", f"cache_dir={cache_dir}", "algo=reinforce")
+    tuner = FineTuner(cfg, tiny_pretrained, tmp_path, progress=False)
+    batch = tuner.collect(0)
+    assert batch.batch_size == (2, 4)  # 8 steps from 2 worlds
+    rows, steps = tuner.rows(batch)
+    assert steps.batch_size == (8,) and len(rows) == int(batch["agents", "mask"].sum())
+    scene = steps["scene"]
+    role = scene.role[rows["step"], rows["agent_index"]]
+    assert (role == 1).all()  # ROLE_CBV: every row's agent is a CBV of its own step's scene
+    assert set((rows["step"] // 4).tolist()) <= {0, 1}

@@ -15,6 +15,7 @@ pretrain:
 finetune:
   iterations: 100
   steps_per_iteration: 2048
+  torch_worlds: 64        # on world=torch: worlds collected from at once (steps_per_iteration / this each)
 probe:                   # held-out states on which fine-tuning's movement is measured (forsim.probe)
   episodes: 16
   duration: 40.0          # [s] per probe episode

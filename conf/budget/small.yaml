@@ -13,6 +13,7 @@ pretrain:
 finetune:
   iterations: 8
   steps_per_iteration: 128
+  torch_worlds: 16        # on world=torch: worlds collected from at once (steps_per_iteration / this each)
 probe:                   # held-out states on which fine-tuning's movement is measured (forsim.probe)
   episodes: 4
   duration: 20.0          # [s] per probe episode
