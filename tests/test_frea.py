@@ -267,6 +267,7 @@ def test_feasibility_cache_ignores_the_run_seed(cache_dir):
     ("algo.control_limits.steering=0", "algo.control_limits.steering"),
     ("algo.feasibility.expectile=1.5", "algo.feasibility.expectile"),
     ("budget.frea.steps_per_iteration=0", "budget.frea.steps_per_iteration"),
+    ("world=torch", "world=torch"),
 ])
 def test_bad_frea_values_are_refused_naming_the_key(cache_dir, override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
