@@ -325,8 +325,8 @@ def test_driving_logs_built_on_the_batched_world_are_highway_envs(demos: str):
     cfg = compose_cfg(f"demos={demos}")
     domain = to_plain(cfg.demos)
     seeds, horizon = [5, 6, 7], int(cfg.model.horizon)
-    expected = build_demos(cfg.env, seeds, 6.0, horizon, progress=False, domain=domain)
-    got = join_episodes(batched_episode_logs(cfg.env, seeds, 6.0, horizon, batch=2, dtype="float64", progress=False,
+    expected = build_demos(cfg.env, seeds, 4.0, horizon, progress=False, domain=domain)
+    got = join_episodes(batched_episode_logs(cfg.env, seeds, 4.0, horizon, batch=2, dtype="float64", progress=False,
                                              domain=domain))
     assert got.batch_size == expected.batch_size
     for key in ("future_valid", "episode", "step", "seed"):
