@@ -341,9 +341,8 @@ class TorchWorld:
         t = self.traffic
         override = torch.zeros_like(t.alive) if override is None else override & t.alive
         handed_back = self.overridden & ~override
-        if bool(handed_back.any()):
-            t.target_lane = torch.where(handed_back, t.lane, t.target_lane)
-            t.timer = torch.where(handed_back, torch.zeros_like(t.timer), t.timer)
+        t.target_lane = torch.where(handed_back, t.lane, t.target_lane)
+        t.timer = torch.where(handed_back, torch.zeros_like(t.timer), t.timer)
         acting = t.alive & ~t.crashed & ~override
         wander = None if self.drivers is None else self.drivers.wander_step(acting)
         t, idm_acc, idm_steer = decide(t, self.road, acting, wander)
