@@ -287,9 +287,7 @@ class BatchedTrafficEnv(EnvBase):
         available[:, 0] = False
         skip = freed if worlds is None else freed | ~worlds[:, None]
         slots = self.selector.fill(xy, vel, ref_yaw, available, skip)
-        new = slots != before
-        self._ctrl.turn_errors[new] = 0.0
-        self._ctrl.speed_errors[new] = 0.0
+        self._ctrl = self.pid.reset(self._ctrl, slots != before)  # a new vehicle in a slot: a fresh controller
         return freed
 
     def _observe(self, collision: torch.Tensor, offroad: torch.Tensor, distance: torch.Tensor) -> TensorDict:

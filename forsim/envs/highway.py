@@ -344,9 +344,7 @@ class TrafficEnv(EnvBase):
             paths = world.route_paths(ids, self.selector.horizon, PATH_STEP, MIN_PATH_SPEED)
         slots = self.selector.fill(xy[av], ref_yaw, vel[av], ids, xy, vel, available, skip=freed, paths=paths,
                                    av_path=None if paths is None else paths[av], path_step=PATH_STEP)
-        new = torch.from_numpy(slots != before)
-        self._ctrl.turn_errors[new] = 0.0
-        self._ctrl.speed_errors[new] = 0.0
+        self._ctrl = self.pid.reset(self._ctrl, torch.from_numpy(slots != before))  # a new vehicle: a fresh controller
         # A released CBV gets no override in the next frame: World.step_frame hands it back to its IDM,
         # re-targeting the lane it is in.
         return freed
