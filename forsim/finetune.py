@@ -311,11 +311,15 @@ class FineTuner(Checkpointed):
             parts = [self.window_rows(batch[e]) for e in range(batch.batch_size[0])]
             for e, (rows, _) in enumerate(parts):
                 rows["step"] = rows["step"] + e * T
-            return torch.cat([r for r, _ in parts]), torch.cat([s for _, s in parts])
-        return self.window_rows(batch)
+            rows, steps = torch.cat([r for r, _ in parts]), torch.cat([s for _, s in parts])
+        else:
+            rows, steps = self.window_rows(batch)
+        if Need.GROUP_ADVANTAGE in self.needs:  # one forward simulation over every row of every world
+            rows = self.hook.rows(rows, steps["scene"][rows["step"]])
+        return rows, steps
 
     def window_rows(self, batch: TensorDict) -> tuple[TensorDict, TensorDict]:
-        """:meth:`rows` of one world's window ``[T]``."""
+        """:meth:`rows` of one world's window ``[T]``, but the group advantages (:meth:`rows` adds them)."""
         T = batch.batch_size[0]
         a, nxt = batch[GROUP], batch["next", GROUP]
         n = a.batch_size[1]
@@ -351,8 +355,6 @@ class FineTuner(Checkpointed):
         if Need.RETURNS in self.needs:
             self.loss.compute_returns(td)
         rows = td[td["mask"]]
-        if Need.GROUP_ADVANTAGE in self.needs:
-            rows = self.hook.rows(rows, scene[rows["step"]])
         episode = torch.cat([torch.zeros(1, dtype=torch.long), batch["next", "done"].reshape(T)[:-1].long().cumsum(0)])
         future, future_valid = real_futures(scene, episode, self.env.frames, int(self.cfg.model.horizon))
         steps = TensorDict(scene=scene, future=future, future_valid=future_valid, batch_size=[T])

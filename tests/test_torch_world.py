@@ -343,10 +343,10 @@ def test_driving_logs_built_on_the_batched_world_are_highway_envs(demos: str):
 
 def test_fine_tuning_collects_from_several_worlds_at_once(tiny_pretrained, cache_dir, tmp_path, one_thread):
     """world=torch: an iteration collects budget.finetune.torch_worlds windows side by side; each row's step indexes
-    the concatenated steps, whose scene holds the row's CBV."""
+    the concatenated steps, whose scene holds the row's CBV; the group advantages come from one forward simulation."""
     from forsim.finetune import FineTuner
 
-    cfg = compose_cfg("budget=tiny", "world=torch", f"cache_dir={cache_dir}", "algo=reinforce")
+    cfg = compose_cfg("budget=tiny", "world=torch", f"cache_dir={cache_dir}")  # rift: group advantages too
     tuner = FineTuner(cfg, tiny_pretrained, tmp_path, progress=False)
     batch = tuner.collect(0)
     assert batch.batch_size == (2, 4)  # 8 steps from 2 worlds
@@ -356,3 +356,6 @@ def test_fine_tuning_collects_from_several_worlds_at_once(tiny_pretrained, cache
     role = scene.role[rows["step"], rows["agent_index"]]
     assert (role == 1).all()  # ROLE_CBV: every row's agent is a CBV of its own step's scene
     assert set((rows["step"] // 4).tolist()) <= {0, 1}
+    assert rows["group_advantage"].shape == rows["valid"].shape  # one forward simulation over both worlds' rows
+    none = tuner.hook.simulate(scene[:0], rows["agent_index"][:0], rows["candidates"][:0], rows["valid"][:0])
+    assert none[0].shape == (0, rows["valid"].shape[1])  # a window without a CBV has nothing to simulate

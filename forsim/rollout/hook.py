@@ -35,6 +35,9 @@ class ForwardSimulationHook(TensorDictModuleBase):
     def simulate(self, scene: Scene, center: torch.Tensor, candidates: torch.Tensor,
                  valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns and group advantages ``[b, G]`` of ``b`` (state, CBV) pairs, in chunks of states."""
+        if not center.shape[0]:  # nothing collected (no CBV in the window)
+            empty = torch.zeros(valid.shape, dtype=torch.float32)
+            return empty, empty.clone()
         returns, advantages = [], []
         for i in range(0, center.shape[0], self.chunk):
             sl = slice(i, i + self.chunk)
