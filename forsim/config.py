@@ -194,11 +194,11 @@ def _torch_world_problems(get) -> list[str]:
     if worlds is not None and (isinstance(worlds, bool) or not isinstance(worlds, int) or worlds < 1):
         problems.append(f"budget.finetune.torch_worlds={worlds!r} must be a whole number >= 1")
     elif isinstance(worlds, int) and isinstance(steps, int) and steps % worlds:
-        problems.append(f"budget.finetune.steps_per_iteration={steps} is not a multiple of budget.finetune.torch_worlds="
-                        f"{worlds}: each world collects the same number of steps")
+        problems.append(f"budget.finetune.steps_per_iteration={steps} is not a multiple of "
+                        f"budget.finetune.torch_worlds={worlds}: each world collects the same number of steps")
     if get("algo.cbv_control") not in (None, "policy", "idm"):
-        problems.append(f"algo={get('algo.name')} drives the CBVs by {get('algo.cbv_control')!r} control, which world=torch "
-                        "does not model: use world=highway_env with it")
+        problems.append(f"algo={get('algo.name')} drives the CBVs by {get('algo.cbv_control')!r} control, which "
+                        "world=torch does not model: use world=highway_env with it")
     return problems
 
 
@@ -230,8 +230,8 @@ def validate(cfg: DictConfig) -> None:
                 "model.predictor.ffn_ratio",
                 "budget.demos.episodes", "budget.pretrain.epochs", "budget.pretrain.batch_size",
                 "budget.finetune.iterations", "budget.finetune.steps_per_iteration", "budget.probe.episodes",
-                "budget.probe.states", "algo.epochs", "algo.batch_size", "budget.eval.episodes", "budget.eval.torch_episodes",
-                "workers"):
+                "budget.probe.states", "algo.epochs", "algo.batch_size", "budget.eval.episodes",
+                "budget.eval.torch_episodes", "workers"):
         positive(key, integer=True)
     for key in ("budget.demos.duration", "budget.eval.duration", "budget.probe.duration"):
         positive(key)

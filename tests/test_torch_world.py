@@ -234,8 +234,8 @@ def test_batched_env_passes_torchrl_checks_and_is_traffic_env_world_by_world():
 def test_batched_evaluation_logs_what_highway_env_evaluation_logs():
     """The evaluation on world=torch (2 worlds, 3 episodes: a world takes the next seed when its episode ends) writes
     the per-tick log highway-env's evaluation writes on the same seeds, row for row (float64 world)."""
-    from forsim.evaluate import run_episodes, run_episodes_batched
     from forsim.envs.highway import make_env
+    from forsim.evaluate import run_episodes, run_episodes_batched
     from forsim.models.planner import Planner
     from forsim.policy import TrafficPolicy
 
@@ -270,7 +270,8 @@ def test_batched_cbv_selection_is_cbv_selectors_world_by_world():
 
     rng = np.random.default_rng(3)
     E, N, n = 200, 12, 2
-    xy = np.stack([rng.uniform(-80, 80, (E, N)), rng.choice([0.0, 4.0, 8.0, 12.0], (E, N)) + rng.normal(0, 0.5, (E, N))], -1)
+    lanes_y = rng.choice([0.0, 4.0, 8.0, 12.0], (E, N)) + rng.normal(0, 0.5, (E, N))
+    xy = np.stack([rng.uniform(-80, 80, (E, N)), lanes_y], -1)
     vel = np.stack([rng.uniform(15, 30, (E, N)), rng.normal(0, 0.5, (E, N))], -1)
     available = rng.random((E, N)) < 0.9
     available[:, 0] = False
@@ -305,7 +306,8 @@ def test_torchrl_collector_collects_from_every_world_at_once():
     cfg = compose_cfg("world=torch", "env.duration=3")
     env = make_batched_env(cfg, batch=3, seed=3)
     policy = TrafficPolicy(Planner.from_cfg(cfg.model).eval(), cfg.model, mode="sample")
-    collector = Collector(env, policy, frames_per_batch=3 * 8, total_frames=3 * 8, auto_register_policy_transforms=False)
+    collector = Collector(env, policy, frames_per_batch=3 * 8, total_frames=3 * 8,
+                          auto_register_policy_transforms=False)
     batch = next(iter(collector))
     collector.shutdown()
     assert batch.batch_size == (3, 8)

@@ -13,7 +13,8 @@ import sys
 
 from forsim.bench import env, forward, parity, planner, world
 
-COMMANDS = {"planner": planner, "env": env, "forward": forward, "world": world, "parity": parity}  # name -> benchmark module
+# name -> benchmark module
+COMMANDS = {"planner": planner, "env": env, "forward": forward, "world": world, "parity": parity}
 
 
 def main(argv: list[str] | None = None) -> None:

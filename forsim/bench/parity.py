@@ -106,7 +106,8 @@ def run(args: argparse.Namespace) -> None:
     own = [stats.wasserstein_distance(resample(), resample()) for _ in range(200)]
     print(f"{args.episodes} episodes of {args.duration:g} s per world, torch world in {args.dtype}")
     print(f"speed [m/s]: mean highway-env {hw_speed.mean():.3f}, torch {tr_speed.mean():.3f}; Wasserstein distance "
-          f"{distance:.4f} m/s, highway-env against itself (bootstrap 95th percentile) {np.quantile(own, 0.95):.4f} m/s")
+          f"{distance:.4f} m/s, highway-env against itself (bootstrap 95th percentile) "
+          f"{np.quantile(own, 0.95):.4f} m/s")
     for name, k in (("lane changes per km", 2), ("collisions per km", 3)):
         hw_rate = np.array([e[k] / max(e[1], 1e-9) for e in hw])
         tr_rate = np.array([e[k] / max(e[1], 1e-9) for e in tr])

@@ -31,7 +31,6 @@ from forsim.scene import Scene
 from forsim.sim.pid import PIDController
 from forsim.sim.road import take_lanes
 
-
 # Who drives the CBVs on the batched world: the policy's trajectories (PID-tracked) or the world's IDM/MOBIL.
 BATCHED_CONTROLS = ("policy", "idm")
 
@@ -49,7 +48,8 @@ class BatchedCBVSelector:
         self.horizon, self.dist_scale, self.time_scale = horizon, dist_scale, time_scale
         self.slots = torch.full((batch, n_cbv), FREE, dtype=torch.int64, device=device)
 
-    def release(self, xy: torch.Tensor, alive: torch.Tensor, crashed: torch.Tensor, offroad: torch.Tensor) -> torch.Tensor:
+    def release(self, xy: torch.Tensor, alive: torch.Tensor, crashed: torch.Tensor,
+                offroad: torch.Tensor) -> torch.Tensor:
         """Free the slots whose CBV left the AV's neighbourhood (``> release_radius``), crashed, went off the road
         or vanished. ``xy [E, N, 2]`` (slot 0 the AV), the flags ``[E, N]``. Returns ``[E, n]`` bool: freed now."""
         held = self.slots != FREE

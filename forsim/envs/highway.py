@@ -269,7 +269,8 @@ class TrafficEnv(EnvBase):
                 if self.cbv_control == "policy":
                     acc, steer, ctrl = self.pid(state, plan, frame, ctrl, self.dt)
                 elif self.cbv_control == "direct":
-                    acc, steer = torch.maximum(torch.minimum(plan, self.control_limits), -self.control_limits).unbind(-1)
+                    limits = self.control_limits
+                    acc, steer = torch.maximum(torch.minimum(plan, limits), -limits).unbind(-1)
                 if self.cbv_control != "idm":
                     world.step_frame(dict(zip(slots[active].tolist(), zip(acc.tolist(), steer.tolist(), strict=True),
                                               strict=True)))

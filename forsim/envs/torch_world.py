@@ -34,8 +34,16 @@ from gymnasium.utils import seeding
 
 from forsim.config import to_plain
 from forsim.envs.world import draw
-from forsim.scene import MAX_BRANCHES, N_AGENT_FEATURES, ROLE_AV, ROLE_BACKGROUND, ROLE_CBV, ROLE_PAD, ROUTE_LANES, \
-    AgentFeature, Scene
+from forsim.scene import (
+    MAX_BRANCHES,
+    N_AGENT_FEATURES,
+    ROLE_AV,
+    ROLE_BACKGROUND,
+    ROLE_CBV,
+    ROLE_PAD,
+    ROUTE_LANES,
+    Scene,
+)
 from forsim.sim.bicycle import VEHICLE_LENGTH, VEHICLE_WIDTH
 from forsim.sim.road import Road, lane_distance, lane_frame, on_lane, take_lanes
 from forsim.sim.traffic import DEFAULT_DRIVER, DELTA_RANGE, DRIVER_FIELDS, Traffic, advance, decide
@@ -97,7 +105,8 @@ def spawn_highway(seed: int, config: Mapping, capacity: int) -> dict[str, np.nda
         rng.choice(tos)
         lane_id = config.get("initial_lane_id") if ego else None
         lane = int(rng.choice(lanes)) if lane_id is None else int(lane_id)
-        speed = EGO_SPEED if ego else rng.uniform(SPAWN_SPEED_RANGE[0] * SPEED_LIMIT, SPAWN_SPEED_RANGE[1] * SPEED_LIMIT)
+        low, high = SPAWN_SPEED_RANGE[0] * SPEED_LIMIT, SPAWN_SPEED_RANGE[1] * SPEED_LIMIT
+        speed = EGO_SPEED if ego else rng.uniform(low, high)
         spacing = float(config["ego_spacing"]) if ego else 1.0 / float(config["vehicles_density"])
         offset = spacing * (12 + 1.0 * speed) * np.exp(-5 / 40 * lanes)
         x0 = 3 * offset if x_max is None else x_max
@@ -159,7 +168,7 @@ class HumanDrivers:
         for e, d in zip(envs.tolist(), drawn, strict=True):
             n = len(d["desired_speed"])
 
-            def put(field, values):
+            def put(field, values, e=e, n=n):
                 field[e, :n] = torch.as_tensor(values, dtype=field.dtype, device=field.device)
 
             put(traffic.target_speed, d["desired_speed"])
@@ -251,9 +260,12 @@ class TorchWorld:
             batch_size=[E, N], device=self.device,
         )
         road = highway_road(self.lane_slots, self.lane_slots, dtype, self.device)
-        self.road = Road(**{k: torch.as_tensor(v, device=self.device, dtype=torch.bool if k == "valid" else
-                            (torch.int64 if np.asarray(v).dtype.kind == "i" else dtype))[None].expand(E, *np.shape(v)).clone()
-                            for k, v in road.items()}, batch_size=[E], device=self.device)
+
+        def field(value: np.ndarray) -> torch.Tensor:  # one world's road field, repeated for the E worlds
+            kind = {"b": torch.bool, "i": torch.int64}.get(np.asarray(value).dtype.kind, dtype)
+            return torch.as_tensor(value, device=self.device, dtype=kind)[None].expand(E, *np.shape(value)).clone()
+
+        self.road = Road(**{k: field(v) for k, v in road.items()}, batch_size=[E], device=self.device)
         self.frame = torch.zeros(E, dtype=torch.int64, device=self.device)
         self.seeds = torch.full((E,), -1, dtype=torch.int64, device=self.device)
         self.overridden = false.clone()
@@ -477,12 +489,13 @@ class TorchWorld:
         point_valid[:, :nk, :own] = kept_pts
         first = kept_pts.to(torch.int8).argmax(-1)
         s0 = torch.zeros(E, L, dtype=torch.float32, device=dev)
-        s0[:, :nk] = torch.where(kept_ok, s.gather(1, kept[..., None].expand(-1, -1, own)).gather(2, first[..., None])[..., 0],
-                                 0.0).float()
+        kept_s = s.gather(1, kept[..., None].expand(-1, -1, own)).gather(2, first[..., None])[..., 0]
+        s0[:, :nk] = torch.where(kept_ok, kept_s, 0.0).float()
         fields = dict(
             lanes=lanes, lane_point_valid=point_valid,
             lane_valid=torch.arange(L, device=dev).expand(E, -1) < kept_ok.sum(1, keepdim=True),
-            lane_width=take(road.width, 0.0, torch.float32), lane_speed_limit=take(road.speed_limit, 0.0, torch.float32),
+            lane_width=take(road.width, 0.0, torch.float32),
+            lane_speed_limit=take(road.speed_limit, 0.0, torch.float32),
             lane_left=remapped(road.left), lane_right=remapped(road.right), lane_successor=remapped(road.successor),
             lane_branches=torch.full((E, L, MAX_BRANCHES), -1, dtype=torch.int64, device=dev),
             lane_s0=s0, lane_length=take(road.length, 0.0, torch.float32),

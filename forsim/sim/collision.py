@@ -124,7 +124,8 @@ def collides_with_any(boxes: torch.Tensor, valid: torch.Tensor | None = None) ->
     return pairwise_collisions(boxes, valid).any(dim=-1)
 
 
-def _interval_distance(min_a: torch.Tensor, max_a: torch.Tensor, min_b: torch.Tensor, max_b: torch.Tensor) -> torch.Tensor:
+def _interval_distance(min_a: torch.Tensor, max_a: torch.Tensor, min_b: torch.Tensor,
+                       max_b: torch.Tensor) -> torch.Tensor:
     """highway-env's ``utils.interval_distance``: ``min_b - max_a`` if ``min_a < min_b`` else ``min_a - max_b``."""
     return torch.where(min_a < min_b, min_b - max_a, min_a - max_b)
 
@@ -190,7 +191,8 @@ def sat_collisions(
     return hit.reshape(batch + (n,)), impact.reshape(batch + (n, 2)), has_impact.reshape(batch + (n,))
 
 
-def _sat_pairs(a: torch.Tensor, b: torch.Tensor, relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _sat_pairs(a: torch.Tensor, b: torch.Tensor,
+               relative: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``utils.are_polygons_intersecting`` for pairs of boxes ``a, b [P, 5]`` and ``a``'s displacement relative
     to ``b`` ``[P, 2]``: ``(intersecting [P], will_intersect [P], translation [P, 2])`` (steps 2-3 above)."""
 

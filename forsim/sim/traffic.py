@@ -45,7 +45,7 @@ from tensordict import tensorclass
 from forsim.scene import wrap_to_pi
 from forsim.sim.bicycle import HALF_LENGTH, MAX_STEERING_ANGLE, VEHICLE_LENGTH, VEHICLE_WIDTH, bicycle_step
 from forsim.sim.collision import sat_collisions
-from forsim.sim.road import NO_LANE, Road, after_end, closest_lane, lane_frame, on_lane, reachable, take_lanes
+from forsim.sim.road import Road, after_end, closest_lane, lane_frame, on_lane, reachable, take_lanes
 
 # IDMVehicle: longitudinal (IDM)
 ACC_MAX = 6.0  # [m/s^2] IDMVehicle.ACC_MAX, the command's hard limit
