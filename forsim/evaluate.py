@@ -202,11 +202,12 @@ def run_episodes_batched(env, policy: TrafficPolicy, seeds: list[int], progress:
     while active.any():
         td = policy(td)
         td = env.step(td)
-        obs = td["next"]
+        step = td.cpu()  # the log is built on the host (a no-op on device=cpu): one copy per decision step
+        obs = step["next"]
         worlds = torch.as_tensor(np.flatnonzero(active))
         rows = _new_frames_batched(obs, worlds, frames, episode, seed, env.world.scenario, tick + 1, dt,
-                                   env.world.traffic.crashed)
-        rows["reward"] = _step_rewards_batched(rows, td, tick + frames)
+                                   env.world.traffic.crashed.cpu())
+        rows["reward"] = _step_rewards_batched(rows, step, tick + frames)
         parts.append(rows.drop(columns="_world"))
         tick += frames
         done = obs["done"].reshape(-1).numpy() & active
