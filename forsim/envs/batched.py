@@ -24,7 +24,7 @@ from torchrl.envs import EnvBase
 
 from forsim.config import to_plain
 from forsim.envs.cbv import FREE
-from forsim.envs.highway import GROUP, scene_spec
+from forsim.envs.highway import GROUP, dones, scene_spec
 from forsim.envs.torch_world import TorchWorld
 from forsim.reward import RewardModel, transition_reward
 from forsim.scene import Scene
@@ -206,7 +206,8 @@ class BatchedTrafficEnv(EnvBase):
         self.reset_worlds(worlds, seeds)
         zero = torch.zeros(self.E, self.n_cbv, 1, dtype=torch.bool, device=self.device)
         out = self._observe(zero, zero, torch.zeros(self.E, self.n_cbv, 1, device=self.device))
-        out.update(_dones(torch.zeros(self.E, 1, dtype=torch.bool, device=self.device), zero))
+        no = torch.zeros(self.E, 1, dtype=torch.bool, device=self.device)
+        out.update(dones(no, no, zero, zero))
         if self._last is not None and len(worlds) < self.E:  # the other worlds keep their last observation
             keep = torch.ones(self.E, dtype=torch.bool, device=self.device)
             keep[list(worlds)] = False
@@ -249,7 +250,7 @@ class BatchedTrafficEnv(EnvBase):
             offroad |= off_now
             off_frames.append(off_now)
             crash_events.append(world.traffic.crashed.gather(1, slots.clamp(min=0)) & ~crashed_before & held)
-        self._ctrl = PIDState_where(held, ctrl, self._ctrl)
+        self._ctrl[held] = ctrl[held]  # the slots that drove keep their controller's new errors
         collision = world.traffic.crashed.gather(1, slots.clamp(min=0)) & held
         av_crashed = world.traffic.crashed[:, 0]
         episode_done = world.done
@@ -264,8 +265,8 @@ class BatchedTrafficEnv(EnvBase):
                                       torch.stack(off_frames, -1), self.dt)
         reward = torch.where(held, per_frame.sum(-1), 0.0)[..., None].float()
         out.set((GROUP, "reward"), reward)
-        out.update(_dones(av_crashed[:, None], terminated[..., None], truncated[..., None],
-                          (episode_done & ~av_crashed)[:, None]))
+        out.update(dones(av_crashed[:, None], (episode_done & ~av_crashed)[:, None], terminated[..., None],
+                         truncated[..., None]))
         self._last = out.exclude((GROUP, "reward"))
         return out
 
@@ -303,15 +304,6 @@ class BatchedTrafficEnv(EnvBase):
         return TensorDict(scene=scene.to_tensordict(), agents=agents, batch_size=(self.E,))
 
 
-def PIDState_where(mask: torch.Tensor, new, old):  # noqa: N802 - reads as the tensorclass it builds
-    """The PID state ``new`` where ``mask [E, n]`` holds, else ``old``."""
-    keep = mask[..., None]
-    out = old.clone()
-    out.turn_errors = torch.where(keep, new.turn_errors, old.turn_errors)
-    out.speed_errors = torch.where(keep, new.speed_errors, old.speed_errors)
-    return out
-
-
 def _batched(spec: Composite, batch: int) -> Composite:
     """A per-world Scene spec with the world dim in front."""
     return Composite({k: _expand(v, batch) for k, v in spec.items()}, shape=(batch,))
@@ -322,17 +314,3 @@ def _expand(spec, batch: int):
         return Bounded(spec.space.low.expand(batch, *spec.shape), spec.space.high.expand(batch, *spec.shape),
                        shape=(batch, *spec.shape), dtype=spec.dtype)
     return type(spec)(shape=(batch, *spec.shape), dtype=spec.dtype)
-
-
-def _dones(episode_terminated: torch.Tensor, slot_terminated: torch.Tensor, slot_truncated: torch.Tensor | None = None,
-           episode_truncated: torch.Tensor | None = None) -> TensorDict:
-    """Done entries: episode ``[E, 1]``, slots ``[E, n, 1]`` (``_dones(zeros, zeros)``: nothing done)."""
-    slot_truncated = torch.zeros_like(slot_terminated) if slot_truncated is None else slot_truncated
-    episode_truncated = torch.zeros_like(episode_terminated) if episode_truncated is None else episode_truncated
-    E, n = slot_terminated.shape[:2]
-    return TensorDict(
-        done=episode_terminated | episode_truncated, terminated=episode_terminated, truncated=episode_truncated,
-        agents=TensorDict(done=slot_terminated | slot_truncated, terminated=slot_terminated, truncated=slot_truncated,
-                          batch_size=(E, n)),
-        batch_size=(E,),
-    )

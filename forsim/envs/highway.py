@@ -238,7 +238,7 @@ class TrafficEnv(EnvBase):
         self._select(release=False)
         zero_flag = torch.zeros(self.n_cbv, 1, dtype=torch.bool)
         out = self._observe(zero_flag, zero_flag, torch.zeros(self.n_cbv, 1))
-        out.update(_dones(torch.zeros(1, dtype=torch.bool), torch.zeros(1, dtype=torch.bool), zero_flag, zero_flag))
+        out.update(dones(torch.zeros(1, dtype=torch.bool), torch.zeros(1, dtype=torch.bool), zero_flag, zero_flag))
         self._last = out
         return out.clone()
 
@@ -312,7 +312,7 @@ class TrafficEnv(EnvBase):
             reward[torch.as_tensor(active), 0] = per_frame.sum(-1)
         out.set((GROUP, "reward"), reward)
         out.update(
-            _dones(
+            dones(
                 torch.tensor([av_crashed]),
                 torch.tensor([episode_done and not av_crashed]),
                 torch.from_numpy(terminated[:, None]),
@@ -372,12 +372,13 @@ class TrafficEnv(EnvBase):
         return TensorDict(scene=scene.to_tensordict(), agents=agents, batch_size=())
 
 
-def _dones(done_t, done_tr, slot_t, slot_tr) -> TensorDict:
-    """Done entries from terminated/truncated flags (episode ``[1]``, slots ``[n, 1]``)."""
+def dones(done_t, done_tr, slot_t, slot_tr) -> TensorDict:
+    """Done entries from terminated/truncated flags: episode ``[*E, 1]``, slots ``[*E, n, 1]`` (``*E``: none for
+    ``TrafficEnv``, the world dim for ``BatchedTrafficEnv``)."""
     return TensorDict(
         done=done_t | done_tr, terminated=done_t, truncated=done_tr,
-        agents=TensorDict(done=slot_t | slot_tr, terminated=slot_t, truncated=slot_tr, batch_size=slot_t.shape[:1]),
-        batch_size=(),
+        agents=TensorDict(done=slot_t | slot_tr, terminated=slot_t, truncated=slot_tr, batch_size=slot_t.shape[:-1]),
+        batch_size=done_t.shape[:-1],
     )
 
 
