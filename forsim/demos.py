@@ -268,8 +268,14 @@ def demos_key(cfg: Any) -> dict:
         "demos": to_plain(cfg.budget.demos),
         "horizon": int(cfg.model.horizon),
         "seed": int(cfg.seed),
-        **({"world": {"name": "torch", "dtype": str(cfg.world.dtype)}} if batched_logs(cfg) else {}),
+        **world_key(cfg),
     }
+
+
+def world_key(cfg: Any) -> dict:
+    """The cache-key entry of the real domain: ``{"world": ...}`` on ``world=torch`` (its precision), nothing on
+    highway-env (so the keys of caches made before the batched world are unchanged)."""
+    return {"world": {"name": "torch", "dtype": str(cfg.world.dtype)}} if batched_logs(cfg) else {}
 
 
 def batched_logs(cfg: Any) -> bool:

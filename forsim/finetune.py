@@ -51,7 +51,8 @@ from tqdm.auto import tqdm
 from forsim.algos import Need, make_loss, make_teacher, teacher_candidate, teacher_reward
 from forsim.cache import atomic_write, config_hash
 from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds
-from forsim.envs.highway import GROUP, make_env
+from forsim.envs.batched import make_closed_loop_env
+from forsim.envs.highway import GROUP
 from forsim.models.planner import Planner
 from forsim.models.predictor import Predictor, predictor_loss
 from forsim.policy import TrafficPolicy, scene_of
@@ -250,12 +251,8 @@ class FineTuner(Checkpointed):
             self.pred_opt = make_optimizer(self.predictor.parameters())
         # The real step's reward: the algo's own (cfg.algo.step_reward, a reward config) or the run's.
         reward = a.get("step_reward") or cfg.reward
-        if OmegaConf.select(cfg, "world.name") == "torch":  # budget.finetune.torch_worlds worlds at once
-            from forsim.envs.batched import make_batched_env
-
-            self.env = make_batched_env(cfg, batch=int(cfg.budget.finetune.torch_worlds), reward=reward)
-        else:
-            self.env = make_env(cfg, reward=reward)
+        # world=torch: budget.finetune.torch_worlds worlds at once
+        self.env = make_closed_loop_env(cfg, int(cfg.budget.finetune.torch_worlds), reward=reward)
         self.policy = TrafficPolicy(self.old_planner, m, mode=a.get("act", "greedy"))
         self.logger: CSVLogger | None = None
 

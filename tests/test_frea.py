@@ -244,6 +244,36 @@ def test_direct_control_env_applies_the_cbvs_acceleration(cache_dir, one_thread)
     assert speeds[3.0] > 1.0 and speeds[-3.0] < -1.0
 
 
+def test_direct_control_on_the_batched_world_drives_each_worlds_cbvs(cache_dir, one_thread):
+    """world=torch: the action [E, n, 2] is clipped to the limits and held over the step, world by world, and the
+    FREA policy acts on every world's slots at once."""
+    from forsim.envs.batched import make_batched_env
+    from forsim.frea.policy import FREAPolicy, make_actor
+
+    cfg = frea_cfg(cache_dir, "world=torch")
+    env = make_batched_env(cfg, batch=2)
+    check_env_specs(env)
+    assert env.action_spec[GROUP, "action"].shape == (2, cfg.env.n_cbv, 2)
+    speeds = {}
+    for acc in (3.0, -3.0):
+        td = env.start([0, 1], [0, 1])
+        held = td[GROUP, "mask"]
+        assert held[:, 0].all()
+        vid = td[GROUP, "vehicle_id"][:, 0]
+        v0 = env.world.traffic.speed[torch.arange(2), vid]
+        td[GROUP, "action"] = torch.tensor([acc, 0.0]).expand(2, cfg.env.n_cbv, 2) * 10  # clipped to the limits
+        env.step(td)
+        speeds[acc] = env.world.traffic.speed[torch.arange(2), vid] - v0
+    # 0.5 s at +-3 m/s^2: 1.5 m/s each way in both worlds (the batched world clips speed as highway-env does).
+    assert (speeds[3.0] > 1.0).all() and (speeds[-3.0] < -1.0).all()
+    policy = FREAPolicy(make_actor(cfg.algo.policy.hidden), (3.0, 0.3), float(cfg.algo.goal_distance), "greedy")
+    td = policy(env.start([0, 1], [0, 1]))
+    assert td[GROUP, "observation"].shape == (2, cfg.env.n_cbv, 24)
+    control = td[GROUP, "action"]
+    assert (control[..., 0].abs() <= 3.0).all() and (control[..., 1].abs() <= 0.3).all()
+    assert (control[~td[GROUP, "mask"]] == 0).all()
+
+
 def test_feasibility_cache_of_another_config_is_rebuilt_with_a_message(cache_dir, caplog, one_thread):
     cfg = frea_cfg(cache_dir)
     feasibility_stage(cfg, progress=False)
@@ -267,7 +297,7 @@ def test_feasibility_cache_ignores_the_run_seed(cache_dir):
     ("algo.control_limits.steering=0", "algo.control_limits.steering"),
     ("algo.feasibility.expectile=1.5", "algo.feasibility.expectile"),
     ("budget.frea.steps_per_iteration=0", "budget.frea.steps_per_iteration"),
-    ("world=torch", "world=torch"),
+    ("budget.frea.steps_per_iteration=15", "budget.frea.torch_worlds"),  # 2 worlds on world=torch
 ])
 def test_bad_frea_values_are_refused_naming_the_key(cache_dir, override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
@@ -299,6 +329,7 @@ def test_feasibility_modes_choose_the_advantage_and_reward(cache_dir, tmp_path, 
 
 
 def test_tiny_frea_runs_end_to_end_and_writes_every_metric(cache_dir, tmp_path, caplog, one_thread):
+    from forsim.evaluate import eval_episodes
     from forsim.metrics import metric_keys
     from forsim.rows import IDENTITY, row_of
     from forsim.run import run
@@ -315,11 +346,16 @@ def test_tiny_frea_runs_end_to_end_and_writes_every_metric(cache_dir, tmp_path, 
     assert metrics[["CPK", "ORR", "RP", "R"]].notna().all(axis=None)  # 2D-TTC may be NaN in one short episode
     assert metrics.algo[0] == "frea" and metrics.experiment[0] == "frea"
     assert row_of("I", metrics.iloc[0].to_dict()).key == "frea"
-    assert out["episodes"] == cfg.budget.eval.episodes
+    assert out["episodes"] == eval_episodes(cfg) == cfg.budget.eval.torch_episodes  # the default world: torch
     scalars = tmp_path / "finetune" / "scalars"
     for name in ("frea/reward_mean", "frea/unsafe_ratio", "loss_objective", "loss_critic", "loss_entropy"):
         values = pd.read_csv(scalars / f"{name}.csv", header=None)[1]
         assert len(values) == cfg.budget.frea.iterations and values.map(math.isfinite).all(), name
     log = pd.read_csv(tmp_path / "eval_log.csv.gz")
-    cbv = log[log.role == "cbv"]
+    # The ticks a CBV drove: its row's role is the one after the step, so a vehicle chosen at a step's end is
+    # logged as a CBV for that step though IDM drove it; take the rows of vehicles already CBVs a step before.
+    frames = round(cfg.env.decision_period / cfg.env.dt)
+    held = log[log.role == "cbv"].set_index(["episode", "agent_id", "tick"]).index
+    before = pd.MultiIndex.from_arrays([log.episode, log.agent_id, log.tick - frames])
+    cbv = log[(log.role == "cbv") & before.isin(held)]
     assert len(cbv) and cbv.acc.abs().max() <= cfg.algo.control_limits.acceleration + 1e-6

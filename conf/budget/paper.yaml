@@ -30,3 +30,4 @@ frea:                    # algo=frea's own stages (forsim.frea)
     updates: 200000       # Q_h / V_h optimiser steps (batch 1024)
   iterations: 400
   steps_per_iteration: 2048  # FREA's buffer: 2048 transitions
+  torch_worlds: 64      # on world=torch: worlds collected from at once (steps_per_iteration / this each; the logs too)

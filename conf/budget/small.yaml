@@ -28,3 +28,4 @@ frea:                    # algo=frea's own stages (forsim.frea): what is left of
     updates: 1000         # Q_h / V_h optimiser steps (batch 1024)
   iterations: 4
   steps_per_iteration: 256  # decision steps collected per PPO iteration (FREA's buffer: 2048 transitions)
+  torch_worlds: 16      # on world=torch: worlds collected from at once (steps_per_iteration / this each; the logs too)

@@ -28,3 +28,4 @@ frea:                    # algo=frea's own stages (forsim.frea)
     updates: 20           # Q_h / V_h optimiser steps
   iterations: 1
   steps_per_iteration: 16 # decision steps collected per PPO iteration
+  torch_worlds: 2       # on world=torch: worlds collected from at once (steps_per_iteration / this each; the logs too)

@@ -5,7 +5,9 @@ world dim: ``"scene"`` a Scene with batch ``[E]``, ``("agents", ...)`` ``[E, n]`
 ``"done" | "terminated" | "truncated"`` ``[E, 1]``. The world is :class:`forsim.envs.torch_world.TorchWorld`
 (highway-env's IDM + MOBIL in batched torch); CBV selection is :class:`BatchedCBVSelector` (the rules of
 :mod:`forsim.envs.cbv` on straight roads, over every world at once); the CBVs track their plans with the
-same batched PID.
+same batched PID (``cbv_control="policy"``), or take the action ``("agents", "action") [E, n, 2]``
+(acceleration [m/s^2], steering [rad]), clipped to ``control_limits`` and held for the decision step
+(``cbv_control="direct"``, ``TrafficEnv``'s).
 
 Episodes end world by world: a reset with ``"_reset" [E, 1]`` starts new episodes in those worlds only (the
 next seeds of the env's seed counter, in world order), and one with only ``("agents", "_reset")`` set leaves
@@ -31,8 +33,9 @@ from forsim.scene import Scene
 from forsim.sim.pid import PIDController
 from forsim.sim.road import take_lanes
 
-# Who drives the CBVs on the batched world: the policy's trajectories (PID-tracked) or the world's IDM/MOBIL.
-BATCHED_CONTROLS = ("policy", "idm")
+# Who drives the CBVs on the batched world: the policy's trajectories (PID-tracked), the world's IDM/MOBIL, or a
+# policy's (acceleration, steering) directly (algo=frea): forsim.envs.highway.CBV_CONTROLS, all of them.
+BATCHED_CONTROLS = ("policy", "idm", "direct")
 
 
 class BatchedCBVSelector:
@@ -105,16 +108,31 @@ def make_batched_env(cfg, batch: int | None = None, **kwargs) -> BatchedTrafficE
                              device=str(cfg.get("device", "cpu")), dtype=DTYPES[cfg.world.dtype])
 
 
+def make_closed_loop_env(cfg, batch: int, **kwargs):
+    """The closed-loop env of the run's real domain: ``batch`` worlds side by side
+    (:func:`make_batched_env`) on ``world=torch``, else one highway-env ``TrafficEnv``
+    (``forsim.envs.highway.make_env``); ``kwargs`` as theirs (``reward``, ``duration``, ...)."""
+    from omegaconf import OmegaConf
+
+    from forsim.envs.highway import make_env
+
+    if OmegaConf.select(cfg, "world.name") == "torch":
+        return make_batched_env(cfg, batch=batch, **kwargs)
+    return make_env(cfg, **kwargs)
+
+
 class BatchedTrafficEnv(EnvBase):
-    """``E`` worlds with PID-tracked CBVs (module docstring). Args: those of ``TrafficEnv`` (``cfg.env``'s keys,
-    ``horizon``, ``reward``, ``seed``, ``pid``, ``cbv_control``) and ``batch`` E, ``device``, ``dtype`` (the
-    world's precision). Junction scenarios and ``env=mix`` are refused (``forsim.envs.torch_world.COVERED``)."""
+    """``E`` worlds with PID-tracked or directly driven CBVs (module docstring). Args: those of ``TrafficEnv``
+    (``cfg.env``'s keys, ``horizon``, ``reward``, ``seed``, ``pid``, ``cbv_control``, ``control_limits``) and
+    ``batch`` E, ``device``, ``dtype`` (the world's precision). Junction scenarios and ``env=mix`` are refused
+    (``forsim.envs.torch_world.COVERED``)."""
 
     def __init__(self, *, scene: Mapping, highway: Mapping | None = None, reward: RewardModel, batch: int = 16,
                  scenario: str = "highway", dt: float = 0.1, decision_period: float = 0.5,
                  duration: float | None = 40.0, n_cbv: int = 2, cbv_radius: float = 60.0,
                  cbv_release_radius: float = 80.0, horizon: int = 40, seed: int = 0, name: str | None = None,
-                 pid: PIDController | None = None, cbv_control: str = "policy", cbv_routes: bool = False,
+                 pid: PIDController | None = None, cbv_control: str = "policy",
+                 control_limits: tuple[float, float] = (3.0, 0.3), cbv_routes: bool = False,
                  mix: Mapping | None = None, scenarios: Mapping | None = None, device: str | torch.device = "cpu",
                  dtype: torch.dtype = torch.float32):
         super().__init__(batch_size=torch.Size([batch]), device=device)
@@ -122,9 +140,9 @@ class BatchedTrafficEnv(EnvBase):
             raise ValueError("world=torch models env=highway, not env=mix (its junctions stay with highway-env): "
                              "use world=highway_env for it")
         if cbv_control not in BATCHED_CONTROLS:
-            raise ValueError(f"cbv_control={cbv_control!r}: world=torch drives the CBVs by {BATCHED_CONTROLS} "
-                             "(algo=frea's direct control runs on world=highway_env)")
+            raise ValueError(f"cbv_control={cbv_control!r}: one of {BATCHED_CONTROLS}")
         self.cbv_control, self.name = cbv_control, name or scenario
+        self.control_limits = torch.tensor([float(x) for x in control_limits], dtype=dtype, device=device)
         env_cfg = {"name": self.name, "scenario": scenario, "dt": dt, "decision_period": decision_period,
                    "duration": duration, "highway": to_plain(highway or {}), "scene": to_plain(scene)}
         self.E, self.n_cbv, self.horizon, self.dt = int(batch), int(n_cbv), int(horizon), float(dt)
@@ -158,8 +176,12 @@ class BatchedTrafficEnv(EnvBase):
             ),
             shape=(E,),
         )
-        self.action_spec = Composite(
-            agents=Composite(action=Unbounded(shape=(E, n, T, 6), dtype=torch.float32), shape=(E, n)), shape=(E,))
+        if self.cbv_control == "direct":
+            limits = self.control_limits.float().expand(E, n, 2)
+            action = Bounded(-limits, limits, shape=(E, n, 2), dtype=torch.float32)
+        else:
+            action = Unbounded(shape=(E, n, T, 6), dtype=torch.float32)
+        self.action_spec = Composite(agents=Composite(action=action, shape=(E, n)), shape=(E,))
         self.reward_spec = Composite(
             agents=Composite(reward=Unbounded(shape=(E, n, 1), dtype=torch.float32), shape=(E, n)), shape=(E,))
         episode = Categorical(2, shape=(E, 1), dtype=torch.bool)
@@ -228,19 +250,22 @@ class BatchedTrafficEnv(EnvBase):
         held = slots != FREE
         plan = tensordict.get((GROUP, "action")).to(world.dtype)
         override = torch.zeros(E, world.capacity, dtype=torch.bool, device=self.device)
-        if self.cbv_control == "policy":
+        if self.cbv_control != "idm":
             override.scatter_(1, torch.where(held, slots, 0), held)
             override[:, 0] = False  # the scatter of empty slots lands on the AV's column: never override it
         distance = torch.zeros(E, n, device=self.device, dtype=world.dtype)
         offroad = torch.zeros(E, n, dtype=torch.bool, device=self.device)
         states, crash_events, off_frames = [self._cbv_states()], [], []
         ctrl = self._ctrl
+        if self.cbv_control == "direct":  # one command, clipped, held over the step's frames
+            a, s = torch.maximum(torch.minimum(plan, self.control_limits), -self.control_limits).unbind(-1)
         for frame in range(self.frames):
             crashed_before = world.traffic.crashed.gather(1, slots.clamp(min=0))
             acc = torch.zeros(E, world.capacity, dtype=world.dtype, device=self.device)
             steer = torch.zeros_like(acc)
             if self.cbv_control == "policy":
                 a, s, ctrl = self.pid(states[-1], plan, frame, ctrl, self.dt)
+            if self.cbv_control != "idm":
                 acc.scatter_(1, slots.clamp(min=0), torch.where(held, a, 0.0))
                 steer.scatter_(1, slots.clamp(min=0), torch.where(held, s, 0.0))
             world.step_frame(acc, steer, override)

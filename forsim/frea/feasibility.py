@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -35,7 +36,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from forsim.cache import cached, config_hash
-from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds
+from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds, world_key
 from forsim.frea.observation import AV_ROW, av_observation, av_violates, constraint, nearest_distance
 from forsim.policy import scene_of
 from forsim.scene import AgentFeature, Scene
@@ -144,8 +145,19 @@ def feasibility_key(cfg: Any) -> dict:
     from omegaconf import OmegaConf
 
     plain = OmegaConf.to_container(cfg, resolve=True)
-    return {"version": CACHE_VERSION, "env": plain["env"], "feasibility": plain["algo"]["feasibility"],
-            "control_limits": plain["algo"]["control_limits"], "budget": plain["budget"]["frea"]["feasibility"]}
+    key = {"version": CACHE_VERSION, "env": plain["env"], "feasibility": plain["algo"]["feasibility"],
+           "control_limits": plain["algo"]["control_limits"], "budget": plain["budget"]["frea"]["feasibility"]}
+    world = world_key(cfg)
+    if world:  # the batched world's logs depend on how many worlds share the steps
+        world["world"]["worlds"] = torch_worlds(cfg)
+    return {**key, **world}
+
+
+def torch_worlds(cfg: Any) -> int:
+    """Worlds side by side on ``world=torch`` (``budget.frea.torch_worlds``) for FREA's logs and collection."""
+    from omegaconf import OmegaConf
+
+    return int(OmegaConf.select(cfg, "budget.frea.torch_worlds", default=1))
 
 
 def feasibility_path(cfg: Any) -> Path:
@@ -171,15 +183,17 @@ def collect_transitions(cfg: Any, progress: bool = False) -> TensorDict:
     (``[b, 1]`` where scalar), from ``budget.frea.feasibility.steps`` decision steps of the closed-loop world,
     the AV rule-based and the CBVs driving random controls (so near-collision states are covered); only
     steps with a vehicle within ``feasibility.radius`` of the AV are kept."""
-    from forsim.envs.highway import make_env
+    from forsim.envs.batched import make_closed_loop_env
     from forsim.frea.policy import FREAPolicy, collect, make_actor
 
     f = cfg.algo.feasibility
-    env = make_env(cfg)
+    env = make_closed_loop_env(cfg, torch_worlds(cfg))
     env.set_seed(data_seed(cfg))
     limits = (float(cfg.algo.control_limits.acceleration), float(cfg.algo.control_limits.steering))
     policy = FREAPolicy(make_actor(cfg.algo.policy.hidden), limits, float(cfg.algo.goal_distance), mode="random")
-    batch = collect(env, policy, int(cfg.budget.frea.feasibility.steps))
+    worlds = env.batch_size.numel()  # the steps shared by the worlds (rounded up); transitions are independent
+    batch = collect(env, policy, worlds * math.ceil(int(cfg.budget.frea.feasibility.steps) / worlds))
+    batch = batch.reshape(-1)
     scene, next_scene = scene_of(batch), Scene.from_tensordict(batch["next", "scene"])
     k = int(f.state_neighbours)
     violated = av_violates(next_scene, float(f.delta), int(f.neighbours))

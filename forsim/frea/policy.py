@@ -10,8 +10,9 @@ observation (:func:`forsim.frea.observation.cbv_observation`), draws a raw actio
 control ``clip(u * limits, -limits, limits)``, i.e. acceleration ``3 u0`` [m/s^2] and steering ``0.3 u1``
 [rad]. Acting rules: ``sample`` (training: ``u`` from the Gaussian), ``greedy`` (evaluation: ``u =
 tanh(mean)``, as FREA evaluates), ``random`` (the feasibility data: ``u`` uniform in ``[-1, 1]^2``).
-It writes under ``"agents"`` (batch ``[n]``): ``action [n, 2]`` (the control, zeros for empty slots),
-``observation [n, 24]``, ``raw_action [n, 2]`` and ``action_log_prob [n]`` (of ``u`` under the Gaussian).
+It writes under ``"agents"`` (batch ``[n]``; ``[E, n]`` on the batched world): ``action [n, 2]`` (the control,
+zeros for empty slots), ``observation [n, 24]``, ``raw_action [n, 2]`` and ``action_log_prob [n]`` (of ``u``
+under the Gaussian).
 """
 
 from __future__ import annotations
@@ -84,7 +85,8 @@ class FREAPolicy(nn.Module):
         self.register_buffer("limits", torch.tensor([float(x) for x in limits]))
 
     def observe(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """``observation [n, 24]`` of every slot and ``mask [n]`` (slot holds a CBV)."""
+        """``observation [*B, n, 24]`` of every slot and ``mask [*B, n]`` (slot holds a CBV); ``B`` the env's batch
+        (``[]`` for ``TrafficEnv``, ``[E]`` for the batched world)."""
         scene = scene_of(td)
         index = td[GROUP, "agent_index"]
         mask = td[GROUP, "mask"] & (index >= 0)
@@ -94,17 +96,17 @@ class FREAPolicy(nn.Module):
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         obs, mask = self.observe(td)
-        n = obs.shape[0]
-        log_prob = torch.zeros(n)
+        slots = obs.shape[:-1]  # [n], or [E, n] on the batched world
+        log_prob = torch.zeros(slots, device=obs.device)
         if self.mode == "random":
-            raw = torch.rand(n, ACTION_DIM) * 2.0 - 1.0
+            raw = torch.rand(*slots, ACTION_DIM, device=obs.device) * 2.0 - 1.0
         else:
-            dist = self.actor.get_dist(TensorDict(observation=obs, batch_size=[n]))
+            dist = self.actor.get_dist(TensorDict(observation=obs, batch_size=slots))
             raw = torch.tanh(dist.mean) if self.mode == "greedy" else dist.sample()
             log_prob = dist.log_prob(raw)
         control = torch.maximum(torch.minimum(raw * self.limits, self.limits), -self.limits)
-        td.set((GROUP, "action"), control * mask[:, None])
+        td.set((GROUP, "action"), control * mask[..., None])
         td.set((GROUP, "observation"), obs)
-        td.set((GROUP, "raw_action"), raw * mask[:, None])
+        td.set((GROUP, "raw_action"), raw * mask[..., None])
         td.set((GROUP, "action_log_prob"), log_prob * mask)
         return td

@@ -43,7 +43,8 @@ from torchrl.objectives import ValueEstimators
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
-from forsim.envs.highway import GROUP, make_env
+from forsim.envs.batched import make_closed_loop_env
+from forsim.envs.highway import GROUP
 from forsim.finetune import (
     Checkpointed,
     collection_seed,
@@ -53,7 +54,7 @@ from forsim.finetune import (
     total_loss,
     truncate_scalars,
 )
-from forsim.frea.feasibility import FeasibilityModel
+from forsim.frea.feasibility import FeasibilityModel, torch_worlds
 from forsim.frea.observation import AV_ROW, av_observation, av_violates, boxes_within, cbv_observation, goal_point
 from forsim.frea.policy import FREAPolicy, collect, make_actor, make_critic
 from forsim.frea.reward import FREAReward
@@ -105,7 +106,7 @@ class FREATrainer(Checkpointed):
         self.reward = FREAReward(**a.reward)
         limits = (float(a.control_limits.acceleration), float(a.control_limits.steering))
         self.policy = FREAPolicy(self.actor, limits, float(a.goal_distance), mode="sample")
-        self.env = make_env(cfg)
+        self.env = make_closed_loop_env(cfg, torch_worlds(cfg))  # world=torch: budget.frea.torch_worlds at once
         self.logger: CSVLogger | None = None
 
     def greedy_policy(self) -> FREAPolicy:
@@ -149,7 +150,33 @@ class FREATrainer(Checkpointed):
 
     def rows(self, batch: TensorDict) -> tuple[TensorDict, dict[str, float]]:
         """The rows of the occupied slots with their advantage (module docstring), and what they say of the
-        closed loop (mean reward, return per CBV episode, goals, collisions, share outside the LFR)."""
+        closed loop (mean reward, return per CBV episode, goals, collisions, share outside the LFR). A batch of
+        ``E`` worlds (``world=torch``: ``[E, T]``) is each world's time-ordered window in turn."""
+        windows = [batch[e] for e in range(batch.batch_size[0])] if batch.batch_dims == 2 else [batch]
+        parts = [self.window_rows(w) for w in windows]
+        out = torch.cat([rows for rows, _ in parts])
+        if len(out):  # A_r and A_h normalised over every world's rows, then FREA's switch
+            valid = torch.ones(len(out), 1, dtype=torch.bool)
+            reward_adv = normalize(out["advantage"], valid)
+            if self.mode == "adv":
+                feas_adv = normalize(out.pop("feasibility_advantage"), valid)
+                reward_adv = switched_advantage(reward_adv, feas_adv, out["value_h"], out["next_value_h"])
+            out["advantage"] = reward_adv
+        c = {k: torch.cat([flags[k] for _, flags in parts]) for k in parts[0][1]}
+        mask = c["mask"]
+        ends = int((c["done"] & mask).sum())
+        stats = {"frea/reward_mean": float(c["reward"][mask].mean()) if mask.any() else 0.0,
+                 "frea/return_per_cbv_episode": float(c["reward"][mask].sum()) / max(ends, 1),
+                 "frea/goals_reached": int(c["reached"].sum()),
+                 "frea/cbv_collisions": int((c["collision"] & mask).sum()),
+                 "frea/cbv_hit_av": int((c["hit_av"] & mask).sum()), "frea/av_crashes": int(c["av_crashed"].sum()),
+                 "frea/unsafe_ratio": float((out["next_value_h"] > 0).float().mean()) if len(out) else 0.0,
+                 "frea/violations": int(c["next_violated"].sum())}
+        return out, stats
+
+    def window_rows(self, batch: TensorDict) -> tuple[TensorDict, dict[str, torch.Tensor]]:
+        """:meth:`rows` of one world's window ``[T]``: its rows, and the flags its statistics count (``reward, mask,
+        done, reached, collision, hit_av [T, n]``, ``av_crashed, next_violated [T]``)."""
         T = batch.batch_size[0]
         agents, nxt = batch[GROUP], batch["next", GROUP]
         n = agents.batch_size[1]
@@ -181,26 +208,15 @@ class FREATrainer(Checkpointed):
             batch_size=[T, n], **{k: v[..., None] for k, v in feas.items()},
         ).transpose(0, 1).contiguous()  # [n, T]: time last, as GAE expects
         with torch.no_grad():
-            self.loss.value_estimator(td)
-        valid = td["mask"][..., None]
-        reward_adv = normalize(td["advantage"], valid)
+            self.loss.value_estimator(td)  # A_r ("advantage") and the value target, along each slot's time
         if self.mode == "adv":
             g = self.cfg.algo.gae
-            feas_adv = normalize(feasibility_advantage(
+            td["feasibility_advantage"] = feasibility_advantage(
                 td["value_h"], td["next_value_h"], td["violated"], td["next_violated"], td["next", "done"],
-                float(g.gamma), float(g.lmbda), float(self.cfg.algo.feasibility.unsafe)), valid)
-            td["advantage"] = switched_advantage(reward_adv, feas_adv, td["value_h"], td["next_value_h"])
-        else:
-            td["advantage"] = reward_adv
-        out = td[td["mask"]]
-        ends = int((done & mask).sum())
-        stats = {"frea/reward_mean": float(reward[mask].mean()) if mask.any() else 0.0,
-                 "frea/return_per_cbv_episode": float(reward[mask].sum()) / max(ends, 1),
-                 "frea/goals_reached": int(reached.sum()), "frea/cbv_collisions": int((collision & mask).sum()),
-                 "frea/cbv_hit_av": int((hit_av & mask).sum()), "frea/av_crashes": int(av_crashed.sum()),
-                 "frea/unsafe_ratio": float((out["next_value_h"] > 0).float().mean()) if len(out) else 0.0,
-                 "frea/violations": int(feas["next_violated"][:, 0].sum())}
-        return out, stats
+                float(g.gamma), float(g.lmbda), float(self.cfg.algo.feasibility.unsafe))
+        flags = {"reward": reward, "mask": mask, "done": done, "reached": reached, "collision": collision,
+                 "hit_av": hit_av, "av_crashed": av_crashed, "next_violated": feas["next_violated"][:, 0]}
+        return td[td["mask"]], flags
 
     def update(self, rows: TensorDict) -> dict[str, float]:
         a = self.cfg.algo
