@@ -51,10 +51,17 @@ def _ablations_resolver(*tables: str) -> str:
     return ",".join(presets_of((str(t) for t in tables), ablation=True))
 
 
+def _world_resolver(scenario: str) -> str:
+    """``world=auto``'s world for ``env.name == scenario``: ``torch`` where the batched world models it."""
+    from forsim.envs.torch_world import COVERED
+
+    return "torch" if str(scenario) in COVERED else "highway_env"
+
+
 def register() -> None:
     """Register the ``sweep`` group (every ``sweeps/*.yaml``) in Hydra's ConfigStore and the
     ``forsim.presets`` resolver (``${forsim.presets:I,II}`` -> the presets of those tables' rows) and
-    ``forsim.ablations`` (the presets of their ablation rows).
+    ``forsim.ablations`` (the presets of their ablation rows), ``forsim.world`` (``world=auto``'s choice).
     Idempotent; ``forsim.run`` and :func:`compose` call it before composing."""
     global _registered
     if _registered:
@@ -69,6 +76,8 @@ def register() -> None:
         OmegaConf.register_new_resolver("forsim.presets", _presets_resolver)
     if not OmegaConf.has_resolver("forsim.ablations"):
         OmegaConf.register_new_resolver("forsim.ablations", _ablations_resolver)
+    if not OmegaConf.has_resolver("forsim.world"):  # world=auto: torch where it models the scenario
+        OmegaConf.register_new_resolver("forsim.world", _world_resolver)
     if not OmegaConf.has_resolver("forsim.pid"):  # the pending-config folder of this process (forsim.rundir)
         OmegaConf.register_new_resolver("forsim.pid", os.getpid)
     _registered = True
@@ -190,15 +199,13 @@ def _torch_world_problems(get) -> list[str]:
         problems.append(f"world.batch={batch!r} must be a whole number >= 1 (worlds stepped at once)")
     if get("world.dtype") not in DTYPES:
         problems.append(f"world.dtype={get('world.dtype')!r}: one of {sorted(DTYPES)}")
-    worlds, steps = get("budget.finetune.torch_worlds"), get("budget.finetune.steps_per_iteration")
-    if worlds is not None and (isinstance(worlds, bool) or not isinstance(worlds, int) or worlds < 1):
-        problems.append(f"budget.finetune.torch_worlds={worlds!r} must be a whole number >= 1")
-    elif isinstance(worlds, int) and isinstance(steps, int) and steps % worlds:
-        problems.append(f"budget.finetune.steps_per_iteration={steps} is not a multiple of "
-                        f"budget.finetune.torch_worlds={worlds}: each world collects the same number of steps")
-    if get("algo.cbv_control") not in (None, "policy", "idm"):
-        problems.append(f"algo={get('algo.name')} drives the CBVs by {get('algo.cbv_control')!r} control, which "
-                        "world=torch does not model: use world=highway_env with it")
+    for stage in ("finetune", "frea"):  # the fine-tuning's and FREA's collection: the worlds share the steps
+        worlds, steps = get(f"budget.{stage}.torch_worlds"), get(f"budget.{stage}.steps_per_iteration")
+        if worlds is not None and (isinstance(worlds, bool) or not isinstance(worlds, int) or worlds < 1):
+            problems.append(f"budget.{stage}.torch_worlds={worlds!r} must be a whole number >= 1")
+        elif isinstance(worlds, int) and isinstance(steps, int) and steps % worlds:
+            problems.append(f"budget.{stage}.steps_per_iteration={steps} is not a multiple of "
+                            f"budget.{stage}.torch_worlds={worlds}: each world collects the same number of steps")
     return problems
 
 

@@ -53,7 +53,9 @@ def seed_everything(seed: int) -> None:
 
 
 def describe(cfg: DictConfig) -> str:
-    choices = HydraConfig.get().runtime.choices if HydraConfig.initialized() else {}
+    choices = dict(HydraConfig.get().runtime.choices) if HydraConfig.initialized() else {}
+    if choices.get("world") == "auto":  # say which world auto chose
+        choices["world"] = f"auto({cfg.world.name})"
     return " ".join(f"{group}={choices.get(group, '?')}" for group in DESCRIBED_GROUPS) + f" seed={cfg.seed}"
 
 

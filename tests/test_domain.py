@@ -168,7 +168,8 @@ def test_reaction_time_delays_the_idm_command_and_the_lane_keeping_wanders(human
 
 
 def logs_cfg(tmp_path, demos: str, budget: str = "tiny"):
-    return compose([f"budget={budget}", f"demos={demos}", f"cache_dir={tmp_path}"])
+    """highway-env's logs (world=highway_env: the reference; the batched world's are tested in test_torch_world)."""
+    return compose([f"budget={budget}", f"demos={demos}", f"cache_dir={tmp_path}", "world=highway_env"])
 
 
 def test_matched_logs_are_those_of_commit_ffb77bb(tmp_path):
@@ -225,7 +226,8 @@ def world_states(env_cfg, seed: int, duration: float) -> list[dict[int, np.ndarr
 
 def test_algo_idm_runs_end_to_end_and_its_cbvs_drive_as_the_world_does(tmp_path, cache_dir):
     res = subprocess.run([sys.executable, "-m", "forsim.run", "algo=idm", "budget=tiny", "hydra.run.dir=run",
-                          f"cache_dir={cache_dir}"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+                          "world=highway_env", f"cache_dir={cache_dir}"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     run = tmp_path / "run"
     metrics = pd.read_csv(run / "metrics.csv")

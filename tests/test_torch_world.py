@@ -324,7 +324,7 @@ def test_driving_logs_built_on_the_batched_world_are_highway_envs(demos: str):
     from forsim.config import to_plain
     from forsim.demos import batched_episode_logs, batched_logs, build_demos, demos_key, join_episodes
 
-    cfg = compose_cfg(f"demos={demos}")
+    cfg = compose_cfg(f"demos={demos}", "world=highway_env")
     domain = to_plain(cfg.demos)
     seeds, horizon = [5, 6, 7], int(cfg.model.horizon)
     expected = build_demos(cfg.env, seeds, 4.0, horizon, progress=False, domain=domain)
