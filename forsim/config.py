@@ -168,11 +168,18 @@ def _frea_problems(get) -> list[str]:
         value = get(key)
         if not isinstance(value, int | float) or not value > 0:
             problems.append(f"{key}={value!r} must be > 0")
-    for key in ("budget.frea.iterations", "budget.frea.steps_per_iteration", "budget.frea.feasibility.steps",
-                "budget.frea.feasibility.updates", "algo.feasibility.batch_size"):
+    counts = ("iterations", "steps_per_iteration", "feasibility.steps", "feasibility.updates")
+    for key in (*(f"budget.frea.{k}" for k in counts), "algo.feasibility.batch_size",
+                *(f"budget.frea.torch.{k}" for k in (*counts, "worlds"))):  # the world=torch values, where set
         value = get(key)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        if (value is not None or not key.startswith("budget.frea.torch.")) and (
+                isinstance(value, bool) or not isinstance(value, int) or value < 1):
             problems.append(f"{key}={value!r} must be a whole number (>= 1)")
+    worlds, steps = get("budget.frea.torch.worlds"), get("budget.frea.torch.steps_per_iteration")
+    steps = get("budget.frea.steps_per_iteration") if steps is None else steps
+    if isinstance(worlds, int) and worlds >= 1 and isinstance(steps, int) and steps % worlds:
+        problems.append(f"budget.frea.torch.steps_per_iteration={steps} is not a multiple of "
+                        f"budget.frea.torch.worlds={worlds}: on world=torch the worlds collect the same number each")
     for key, closed in (("algo.feasibility.expectile", False), ("algo.feasibility.tau", True),
                         ("algo.feasibility.gamma", False), ("algo.gae.gamma", True), ("algo.gae.lmbda", True)):
         value = get(key)
@@ -199,13 +206,12 @@ def _torch_world_problems(get) -> list[str]:
         problems.append(f"world.batch={batch!r} must be a whole number >= 1 (worlds stepped at once)")
     if get("world.dtype") not in DTYPES:
         problems.append(f"world.dtype={get('world.dtype')!r}: one of {sorted(DTYPES)}")
-    for stage in ("finetune", "frea"):  # the fine-tuning's and FREA's collection: the worlds share the steps
-        worlds, steps = get(f"budget.{stage}.torch_worlds"), get(f"budget.{stage}.steps_per_iteration")
-        if worlds is not None and (isinstance(worlds, bool) or not isinstance(worlds, int) or worlds < 1):
-            problems.append(f"budget.{stage}.torch_worlds={worlds!r} must be a whole number >= 1")
-        elif isinstance(worlds, int) and isinstance(steps, int) and steps % worlds:
-            problems.append(f"budget.{stage}.steps_per_iteration={steps} is not a multiple of "
-                            f"budget.{stage}.torch_worlds={worlds}: each world collects the same number of steps")
+    worlds, steps = get("budget.finetune.torch_worlds"), get("budget.finetune.steps_per_iteration")
+    if worlds is not None and (isinstance(worlds, bool) or not isinstance(worlds, int) or worlds < 1):
+        problems.append(f"budget.finetune.torch_worlds={worlds!r} must be a whole number >= 1")
+    elif isinstance(worlds, int) and isinstance(steps, int) and steps % worlds:
+        problems.append(f"budget.finetune.steps_per_iteration={steps} is not a multiple of "
+                        f"budget.finetune.torch_worlds={worlds}: each world collects the same number of steps")
     return problems
 
 

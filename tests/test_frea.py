@@ -297,11 +297,28 @@ def test_feasibility_cache_ignores_the_run_seed(cache_dir):
     ("algo.control_limits.steering=0", "algo.control_limits.steering"),
     ("algo.feasibility.expectile=1.5", "algo.feasibility.expectile"),
     ("budget.frea.steps_per_iteration=0", "budget.frea.steps_per_iteration"),
-    ("budget.frea.steps_per_iteration=15", "budget.frea.torch_worlds"),  # 2 worlds on world=torch
+    ("budget.frea.steps_per_iteration=15", "budget.frea.torch.worlds"),  # 2 worlds on world=torch
+    ("budget.frea.torch.worlds=0", "budget.frea.torch.worlds"),
 ])
 def test_bad_frea_values_are_refused_naming_the_key(cache_dir, override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         validate(frea_cfg(cache_dir, override))
+
+
+def test_the_batched_world_has_its_own_frea_budget(cache_dir):
+    """budget.frea.torch's keys replace budget.frea's on world=torch only (small: FREA's 2048-step buffer from 64
+    worlds at once), and the feasibility cache entry differs with the world."""
+    from forsim.frea.feasibility import frea_budget
+
+    torch_cfg, env_cfg = (compose_cfg("experiment=frea", f"world={w}", f"cache_dir={cache_dir}")
+                          for w in ("torch", "highway_env"))
+    on_torch, on_env = frea_budget(torch_cfg), frea_budget(env_cfg)
+    small = env_cfg.budget.frea
+    assert on_env == {"feasibility": dict(small.feasibility), "iterations": small.iterations,
+                      "steps_per_iteration": small.steps_per_iteration, "worlds": 1}
+    assert on_torch == {"feasibility": dict(small.torch.feasibility), "iterations": small.torch.iterations,
+                        "steps_per_iteration": small.torch.steps_per_iteration, "worlds": small.torch.worlds}
+    assert feasibility_path(torch_cfg) != feasibility_path(env_cfg)
 
 
 def test_feasibility_modes_choose_the_advantage_and_reward(cache_dir, tmp_path, one_thread):
@@ -350,7 +367,7 @@ def test_tiny_frea_runs_end_to_end_and_writes_every_metric(cache_dir, tmp_path, 
     scalars = tmp_path / "finetune" / "scalars"
     for name in ("frea/reward_mean", "frea/unsafe_ratio", "loss_objective", "loss_critic", "loss_entropy"):
         values = pd.read_csv(scalars / f"{name}.csv", header=None)[1]
-        assert len(values) == cfg.budget.frea.iterations and values.map(math.isfinite).all(), name
+        assert len(values) == cfg.budget.frea.iterations and values.map(math.isfinite).all(), name  # tiny: same
     log = pd.read_csv(tmp_path / "eval_log.csv.gz")
     # The ticks a CBV drove: its row's role is the one after the step, so a vehicle chosen at a step's end is
     # logged as a CBV for that step though IDM drove it; take the rows of vehicles already CBVs a step before.

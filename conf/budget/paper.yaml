@@ -30,4 +30,5 @@ frea:                    # algo=frea's own stages (forsim.frea)
     updates: 200000       # Q_h / V_h optimiser steps (batch 1024)
   iterations: 400
   steps_per_iteration: 2048  # FREA's buffer: 2048 transitions
-  torch_worlds: 64      # on world=torch: worlds collected from at once (steps_per_iteration / this each; the logs too)
+  torch:                  # on world=torch (forsim.frea.feasibility.frea_budget): these replace the keys above
+    worlds: 64            # worlds collected from at once (the logs and each iteration's steps shared by them)

@@ -22,10 +22,16 @@ eval:
   episodes: 50            # shared by every row of a seed (the same evaluation seeds): paired comparisons
   duration: 40.0
   torch_episodes: 200         # on world=torch (its episodes side by side): the first of the same seeds
-frea:                    # algo=frea's own stages (forsim.frea): what is left of ~10 min once the evaluation above ran
+frea:                    # algo=frea's own stages (forsim.frea): what is left of ~10 min once the evaluation above ran (highway-env)
   feasibility:
     steps: 300            # decision steps of AV transitions logged for the feasibility model
     updates: 1000         # Q_h / V_h optimiser steps (batch 1024)
   iterations: 4
   steps_per_iteration: 256  # decision steps collected per PPO iteration (FREA's buffer: 2048 transitions)
-  torch_worlds: 16      # on world=torch: worlds collected from at once (steps_per_iteration / this each; the logs too)
+  torch:                  # on world=torch (forsim.frea.feasibility.frea_budget): these replace the keys above
+    worlds: 64            # worlds collected from at once (the logs and each iteration's steps shared by them)
+    feasibility:
+      steps: 4096
+      updates: 2000
+    iterations: 32
+    steps_per_iteration: 2048  # FREA's buffer

@@ -28,4 +28,5 @@ frea:                    # algo=frea's own stages (forsim.frea)
     updates: 20           # Q_h / V_h optimiser steps
   iterations: 1
   steps_per_iteration: 16 # decision steps collected per PPO iteration
-  torch_worlds: 2       # on world=torch: worlds collected from at once (steps_per_iteration / this each; the logs too)
+  torch:                  # on world=torch (forsim.frea.feasibility.frea_budget): these replace the keys above
+    worlds: 2             # worlds collected from at once (the logs and each iteration's steps shared by them)

@@ -145,19 +145,28 @@ def feasibility_key(cfg: Any) -> dict:
     from omegaconf import OmegaConf
 
     plain = OmegaConf.to_container(cfg, resolve=True)
+    budget = frea_budget(cfg)
     key = {"version": CACHE_VERSION, "env": plain["env"], "feasibility": plain["algo"]["feasibility"],
-           "control_limits": plain["algo"]["control_limits"], "budget": plain["budget"]["frea"]["feasibility"]}
+           "control_limits": plain["algo"]["control_limits"], "budget": budget["feasibility"]}
     world = world_key(cfg)
     if world:  # the batched world's logs depend on how many worlds share the steps
-        world["world"]["worlds"] = torch_worlds(cfg)
+        world["world"]["worlds"] = budget["worlds"]
     return {**key, **world}
 
 
-def torch_worlds(cfg: Any) -> int:
-    """Worlds side by side on ``world=torch`` (``budget.frea.torch_worlds``) for FREA's logs and collection."""
+def frea_budget(cfg: Any) -> dict:
+    """``budget.frea`` as this run's world uses it (plain): on ``world=torch`` the keys of ``budget.frea.torch``
+    replace the others (its worlds side by side afford FREA's own buffer sizes), and ``worlds`` is how many
+    worlds collect at once (1 on highway-env)."""
     from omegaconf import OmegaConf
 
-    return int(OmegaConf.select(cfg, "budget.frea.torch_worlds", default=1))
+    budget = OmegaConf.to_container(cfg.budget.frea, resolve=True)
+    on_torch = budget.pop("torch", None) or {}
+    budget["worlds"] = 1
+    if OmegaConf.select(cfg, "world.name") == "torch":
+        budget["feasibility"] = {**budget["feasibility"], **on_torch.get("feasibility", {})}
+        budget.update({k: v for k, v in on_torch.items() if k != "feasibility"})
+    return budget
 
 
 def feasibility_path(cfg: Any) -> Path:
@@ -180,19 +189,21 @@ def av_action(next_scene: Scene, frames: int) -> torch.Tensor:
 
 def collect_transitions(cfg: Any, progress: bool = False) -> TensorDict:
     """The AV's logged transitions ``[b]``: ``state``, ``action``, ``next_state``, ``h`` (of ``s'``), ``done``
-    (``[b, 1]`` where scalar), from ``budget.frea.feasibility.steps`` decision steps of the closed-loop world,
+    (``[b, 1]`` where scalar), from ``budget.frea.feasibility.steps`` decision steps (:func:`frea_budget`) of the
+    closed-loop world,
     the AV rule-based and the CBVs driving random controls (so near-collision states are covered); only
     steps with a vehicle within ``feasibility.radius`` of the AV are kept."""
     from forsim.envs.batched import make_closed_loop_env
     from forsim.frea.policy import FREAPolicy, collect, make_actor
 
     f = cfg.algo.feasibility
-    env = make_closed_loop_env(cfg, torch_worlds(cfg))
+    budget = frea_budget(cfg)
+    env = make_closed_loop_env(cfg, int(budget["worlds"]))
     env.set_seed(data_seed(cfg))
     limits = (float(cfg.algo.control_limits.acceleration), float(cfg.algo.control_limits.steering))
     policy = FREAPolicy(make_actor(cfg.algo.policy.hidden), limits, float(cfg.algo.goal_distance), mode="random")
     worlds = env.batch_size.numel()  # the steps shared by the worlds (rounded up); transitions are independent
-    batch = collect(env, policy, worlds * math.ceil(int(cfg.budget.frea.feasibility.steps) / worlds))
+    batch = collect(env, policy, worlds * math.ceil(int(budget["feasibility"]["steps"]) / worlds))
     batch = batch.reshape(-1)
     scene, next_scene = scene_of(batch), Scene.from_tensordict(batch["next", "scene"])
     k = int(f.state_neighbours)
@@ -221,7 +232,7 @@ def train_feasibility(cfg: Any, data: TensorDict, progress: bool = False) -> tup
     make_opt = instantiate(f.optimizer)
     q_opt = make_opt([*model.q1.parameters(), *model.q2.parameters()])
     v_opt = make_opt(model.v.parameters())
-    updates = int(cfg.budget.frea.feasibility.updates)
+    updates = int(frea_budget(cfg)["feasibility"]["updates"])
     scheds = [torch.optim.lr_scheduler.LambdaLR(o, lambda k: max(0.0, 1.0 - k / updates)) for o in (q_opt, v_opt)]
     gen = torch.Generator().manual_seed(int(f.data_seed))
     losses = {}

@@ -1,6 +1,7 @@
 """FREA's PPO from scratch in closed loop (``scenario_policy/rl/ppo.py``, ``fppo_adv.py``).
 
-Per iteration (``budget.frea.iterations``):
+Per iteration (``budget.frea.iterations``; on ``world=torch`` the keys of ``budget.frea.torch`` replace
+``budget.frea``'s, :func:`forsim.frea.feasibility.frea_budget`):
 
 1. a ``torchrl.collectors.Collector`` drives ``TrafficEnv`` (``cbv_control="direct"``) for
    ``budget.frea.steps_per_iteration`` decision steps, the CBVs sampling from the Gaussian policy
@@ -54,7 +55,7 @@ from forsim.finetune import (
     total_loss,
     truncate_scalars,
 )
-from forsim.frea.feasibility import FeasibilityModel, torch_worlds
+from forsim.frea.feasibility import FeasibilityModel, frea_budget
 from forsim.frea.observation import AV_ROW, av_observation, av_violates, boxes_within, cbv_observation, goal_point
 from forsim.frea.policy import FREAPolicy, collect, make_actor, make_critic
 from forsim.frea.reward import FREAReward
@@ -101,12 +102,13 @@ class FREATrainer(Checkpointed):
         self.loss = instantiate(a.loss)(actor_network=self.actor, critic_network=self.critic)
         self.loss.make_value_estimator(ValueEstimators.GAE, gamma=float(a.gae.gamma), lmbda=float(a.gae.lmbda))
         self.opt = instantiate(a.optimizer)(self.loss.parameters())
-        iterations = int(cfg.budget.frea.iterations)
+        self.budget = frea_budget(cfg)
+        iterations = int(self.budget["iterations"])
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda k: max(0.0, 1.0 - k / iterations))
         self.reward = FREAReward(**a.reward)
         limits = (float(a.control_limits.acceleration), float(a.control_limits.steering))
         self.policy = FREAPolicy(self.actor, limits, float(a.goal_distance), mode="sample")
-        self.env = make_closed_loop_env(cfg, torch_worlds(cfg))  # world=torch: budget.frea.torch_worlds at once
+        self.env = make_closed_loop_env(cfg, int(self.budget["worlds"]))  # world=torch: budget.frea.torch.worlds
         self.logger: CSVLogger | None = None
 
     def greedy_policy(self) -> FREAPolicy:
@@ -136,7 +138,7 @@ class FREATrainer(Checkpointed):
 
     def collect(self, iteration: int) -> TensorDict:
         self.env.set_seed(collection_seed(self.cfg, iteration))
-        return collect(self.env, self.policy, int(self.cfg.budget.frea.steps_per_iteration))
+        return collect(self.env, self.policy, int(self.budget["steps_per_iteration"]))
 
     def feasibility_values(self, scene: Scene, next_scene: Scene) -> dict[str, torch.Tensor]:
         """``V_h`` and the constraint at ``s`` and ``s'`` for each step ``[T]``."""
@@ -244,7 +246,7 @@ class FREATrainer(Checkpointed):
 
     def run(self) -> FREAPolicy:
         """Train for ``budget.frea.iterations`` (resuming after the last checkpoint); the greedy policy."""
-        iterations = int(self.cfg.budget.frea.iterations)
+        iterations = int(self.budget["iterations"])
         ckpt = self.load()
         start = 0 if ckpt is None else int(ckpt["iteration"])
         if start >= iterations:
