@@ -286,6 +286,20 @@ def batched_logs(cfg: Any) -> bool:
     return OmegaConf.select(cfg, "world.name") == "torch"
 
 
+def world_logs(cfg: Any, seeds: Sequence[int], duration: float, domain: Any = None,
+               progress: bool = True) -> TensorDict:
+    """The logs of ``seeds`` (``duration`` [s] each, ``cfg.model.horizon``) played by the run's real domain:
+    ``cfg.world.batch`` at a time on ``world=torch``, else highway-env in ``process_workers`` processes.
+    ``domain``: ``cfg.demos`` (None: the world's own drivers)."""
+    horizon = int(cfg.model.horizon)
+    if batched_logs(cfg):
+        return join_episodes(batched_episode_logs(
+            cfg.env, seeds, duration, horizon, int(cfg.world.batch), device=str(cfg.get("device", "cpu")),
+            dtype=str(cfg.world.dtype), progress=progress, domain=domain))
+    return build_demos(cfg.env, seeds, duration, horizon, progress=progress, domain=domain,
+                       workers=process_workers(cfg, len(seeds)))
+
+
 def demos_path(cfg: Any) -> Path:
     return Path(cfg.cache_dir) / "demos" / f"{config_hash(demos_key(cfg))}.pt"
 
@@ -370,13 +384,7 @@ def load_or_build_demos(cfg: Any, progress: bool = True) -> TensorDict:
         seeds = episode_seeds("train", key["seed"], int(demos["episodes"]))
         log.info("building driving logs (demos=%s): %d episodes of %.0f s", key["domain"]["name"], len(seeds),
                  demos["duration"])
-        if "world" in key:
-            return join_episodes(batched_episode_logs(
-                cfg.env, seeds, float(demos["duration"]), key["horizon"], int(cfg.world.batch),
-                device=str(cfg.get("device", "cpu")), dtype=key["world"]["dtype"], progress=progress,
-                domain=key["domain"]))
-        return build_demos(cfg.env, seeds, float(demos["duration"]), key["horizon"], progress=progress,
-                           domain=key["domain"], workers=process_workers(cfg, len(seeds)))
+        return world_logs(cfg, seeds, float(demos["duration"]), key["domain"], progress)
 
     return cached(
         demos_path(cfg),

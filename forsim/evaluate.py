@@ -14,9 +14,11 @@ Per-tick log columns: ``episode, seed, scenario, tick, time, agent_id, role (av 
 cbv_slot, x, y, yaw, speed, acc, steer, length, width, on_road, crashed, reward``. ``scenario`` names the
 episode's scenario (``env=mix`` draws one per episode seed, ``forsim.envs.mix``; otherwise always the env's).
 Under ``env=mix`` the run folder also gets ``scenario_metrics.csv``: the metrics of each scenario's
-episodes alone, one row per scenario (``scenario`` and the identity columns beside them). ``on_road`` uses highway-env's
-semantics on the Scene's lanes; ``crashed`` is highway-env's flag at the end of the decision step
-the tick belongs to (a vehicle, once crashed, stays crashed). ``reward``: the run's reward model
+episodes alone, one row per scenario (``scenario`` and the identity columns beside them). ``on_road`` uses
+highway-env's semantics on the Scene's lanes (on ``world=torch``: the world's own ``Vehicle.on_road``, each
+vehicle on its current lane of the whole road; the same on highway-env's roads, tested row for row);
+``crashed`` is highway-env's flag at the end of the decision step the tick belongs to (a vehicle, once
+crashed, stays crashed). ``reward``: the run's reward model
 (``cfg.reward``, the reward the forward simulation optimises; the env's per-slot
 ``("next", "agents", "reward")``, summed over the step's frames) for each CBV slot that drove a vehicle
 during a decision step, on that vehicle's row at the step's last tick; NaN on every other row. The row's
@@ -130,13 +132,15 @@ def run_episodes(env, policy: TrafficPolicy, seeds: list[int], progress: bool = 
 
 def _new_frames_batched(obs: TensorDictBase, worlds: torch.Tensor, frames: int, episode: np.ndarray,
                         seed: np.ndarray, scenario: str, tick0: np.ndarray, dt: float,
-                        crashed: torch.Tensor) -> pd.DataFrame:
+                        crashed: torch.Tensor, on_road: torch.Tensor) -> pd.DataFrame:
     """:func:`_new_frames` for the worlds ``worlds [W]`` of a batched observation (Scene batch ``[E]``) at once;
-    ``episode, seed, tick0 [E]`` per world, ``crashed [E, V]`` each world's vehicles' crash flags (by id)."""
-    scene = trim_lanes(scene_of(obs)[worlds])
+    ``episode, seed, tick0 [E]`` per world, ``crashed [E, V]`` each world's vehicles' crash flags (by id),
+    ``on_road [E, frames, V]`` theirs at each new frame (``BatchedTrafficEnv.frame_on_road``: the world's own
+    ``Vehicle.on_road``, which the Scene's lanes approximate for highway-env's log at a cost of 40% of the
+    batched evaluation)."""
+    scene = scene_of(obs)[worlds]
     hist = scene.agents[:, :, -frames:, :]  # [W, N, f, F]
     valid = scene.agent_valid[:, :, -frames:] & (scene.role != ROLE_PAD)[..., None]
-    on_road = scene.on_road(hist[..., [AgentFeature.X, AgentFeature.Y]], hist[..., AgentFeature.YAW])
     w_idx, n_idx, f_idx = valid.nonzero(as_tuple=True)
     rows = hist[w_idx, n_idx, f_idx].numpy()
     world = worlds[w_idx].numpy()
@@ -152,7 +156,7 @@ def _new_frames_batched(obs: TensorDictBase, worlds: torch.Tensor, frames: int, 
     roles = scene.role[w_idx, n_idx].numpy()
     out.insert(6, "role", [ROLE_NAMES.get(int(r), "background") for r in roles])
     out.insert(7, "cbv_slot", scene.cbv_slot[w_idx, n_idx].numpy())
-    out["on_road"] = on_road[w_idx, n_idx, f_idx].numpy()
+    out["on_road"] = on_road[worlds[w_idx], f_idx, ids].numpy()
     out["crashed"] = crashed[worlds[w_idx], ids].numpy()
     out["_world"] = world
     out["_step"] = tick0[world]  # rows in run_episodes' order: by step, then agent, then tick
@@ -161,7 +165,10 @@ def _new_frames_batched(obs: TensorDictBase, worlds: torch.Tensor, frames: int, 
 
 def _step_rewards_batched(rows: pd.DataFrame, td: TensorDictBase, last_tick: np.ndarray) -> np.ndarray:
     """:func:`_step_rewards` for the rows of several worlds (``rows._world``), ``last_tick [E]`` per world."""
-    drove = td[GROUP, "mask"]
+    drove = td[GROUP, "mask"].clone()
+    logged = torch.zeros(drove.shape[0], dtype=torch.bool)
+    logged[torch.as_tensor(np.unique(rows._world.to_numpy()), dtype=torch.int64)] = True
+    drove &= logged[:, None]  # a world whose episodes are all played steps on unlogged
     e, k = drove.nonzero(as_tuple=True)
     rewards = pd.Series(td["next", GROUP, "reward"][e, k, 0].numpy().astype(np.float64),
                         index=pd.MultiIndex.from_arrays([e.numpy(), td[GROUP, "vehicle_id"][e, k].numpy()]))
@@ -206,7 +213,7 @@ def run_episodes_batched(env, policy: TrafficPolicy, seeds: list[int], progress:
         obs = step["next"]
         worlds = torch.as_tensor(np.flatnonzero(active))
         rows = _new_frames_batched(obs, worlds, frames, episode, seed, env.world.scenario, tick + 1, dt,
-                                   env.world.traffic.crashed.cpu())
+                                   env.world.traffic.crashed.cpu(), env.frame_on_road.cpu())
         rows["reward"] = _step_rewards_batched(rows, step, tick + frames)
         parts.append(rows.drop(columns="_world"))
         tick += frames
@@ -282,7 +289,9 @@ def evaluate_stage(cfg: Any, planner, run_dir: Path) -> dict:
     ``metrics.csv``. The env's reward is ``cfg.reward`` whatever the algo trains on (R measures it)."""
     seeds = episode_seeds("eval", int(cfg.seed), eval_episodes(cfg))
     log_df = play_evaluation(cfg, planner.eval(), seeds, workers=process_workers(cfg, len(seeds)))
-    atomic_write(run_dir / "eval_log.csv.gz", lambda p: log_df.to_csv(p, index=False, compression="gzip"))
+    # gzip level 1: half the time of the default 9 for a quarter more bytes (a 200-episode log: 33 s vs 66 s)
+    atomic_write(run_dir / "eval_log.csv.gz",
+                 lambda p: log_df.to_csv(p, index=False, compression={"method": "gzip", "compresslevel": 1}))
     write_episode_metrics(run_dir, log_df, cfg)
     if is_mix(cfg.env):
         write_scenario_metrics(run_dir, log_df, cfg)

@@ -1,7 +1,7 @@
 """How far fine-tuning moved the policy, measured on a fixed probe set of held-out real states.
 
-The probe set is drawn once per run seed: ``budget.probe.episodes`` highway-env episodes of the
-closed-loop world (``cfg.env``, its own IDM drivers) on the ``"probe"`` episode seeds
+The probe set is drawn once per run seed: ``budget.probe.episodes`` episodes of the
+closed-loop world (the run's real domain, ``world``) (``cfg.env``, its own IDM drivers) on the ``"probe"`` episode seeds
 (:func:`forsim.demos.episode_seeds`: disjoint from the driving logs', collection's and evaluation's),
 one state per decision step, and as centre every vehicle within ``budget.pretrain.radius`` of the AV
 (where CBVs are chosen), at most ``budget.probe.states`` (state, vehicle) pairs drawn with a fixed
@@ -43,13 +43,13 @@ class ProbeSet:
     @classmethod
     @torch.no_grad()
     def from_cfg(cls, cfg: Any, pretrained: Planner) -> ProbeSet:
-        from forsim.demos import build_demos, episode_seeds
+        from forsim.demos import episode_seeds, world_logs
         from forsim.features import featurize
         from forsim.pretrain import make_samples
 
         p = cfg.budget.probe
         seeds = episode_seeds("probe", int(cfg.seed), int(p.episodes))
-        logs = build_demos(cfg.env, seeds, float(p.duration), int(cfg.model.horizon), progress=False)
+        logs = world_logs(cfg, seeds, float(p.duration), progress=False)  # the real domain's own drivers
         pairs = make_samples(logs, 1, radius=float(cfg.budget.pretrain.radius))
         generator = torch.Generator().manual_seed(int(cfg.seed))
         pairs = pairs[torch.randperm(len(pairs), generator=generator)[: int(p.states)]]

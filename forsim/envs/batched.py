@@ -12,7 +12,8 @@ same batched PID (``cbv_control="policy"``), or take the action ``("agents", "ac
 Episodes end world by world: a reset with ``"_reset" [E, 1]`` starts new episodes in those worlds only (the
 next seeds of the env's seed counter, in world order), and one with only ``("agents", "_reset")`` set leaves
 every world as it is (freed CBV slots are refilled a step later, as in ``TrafficEnv``). ``reset_worlds``
-starts chosen worlds on chosen seeds (the evaluation's episodes).
+starts chosen worlds on chosen seeds (the evaluation's episodes). After a step, ``frame_on_road [E, frames, V]``
+holds every vehicle's ``Vehicle.on_road`` (on its current lane, highway-env's) at each of the step's frames.
 """
 
 from __future__ import annotations
@@ -255,7 +256,7 @@ class BatchedTrafficEnv(EnvBase):
             override[:, 0] = False  # the scatter of empty slots lands on the AV's column: never override it
         distance = torch.zeros(E, n, device=self.device, dtype=world.dtype)
         offroad = torch.zeros(E, n, dtype=torch.bool, device=self.device)
-        states, crash_events, off_frames = [self._cbv_states()], [], []
+        states, crash_events, off_frames, on_road = [self._cbv_states()], [], [], []
         ctrl = self._ctrl
         if self.cbv_control == "direct":  # one command, clipped, held over the step's frames
             a, s = torch.maximum(torch.minimum(plan, self.control_limits), -self.control_limits).unbind(-1)
@@ -271,11 +272,13 @@ class BatchedTrafficEnv(EnvBase):
             world.step_frame(acc, steer, override)
             states.append(self._cbv_states())
             distance += torch.where(held, (states[-1][..., :2] - states[-2][..., :2]).norm(dim=-1), 0.0)
-            off_now = ~world.on_road().gather(1, slots.clamp(min=0)) & held
+            on_road.append(world.on_road())
+            off_now = ~on_road[-1].gather(1, slots.clamp(min=0)) & held
             offroad |= off_now
             off_frames.append(off_now)
             crash_events.append(world.traffic.crashed.gather(1, slots.clamp(min=0)) & ~crashed_before & held)
         self._ctrl[held] = ctrl[held]  # the slots that drove keep their controller's new errors
+        self.frame_on_road = torch.stack(on_road, 1)  # [E, frames, V]: the evaluation log's on_road
         collision = world.traffic.crashed.gather(1, slots.clamp(min=0)) & held
         av_crashed = world.traffic.crashed[:, 0]
         episode_done = world.done
