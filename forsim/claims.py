@@ -215,8 +215,8 @@ def judge_all(runs: Sequence[Run], claims: Sequence[Claim] = CLAIMS) -> tuple[li
     ok = [r for r in runs if r.status == "ok"]
     warnings: list[str] = []
     groups = []
-    for env, budget in sorted({(r.env, r.budget) for r in ok}, key=lambda k: (str(k[0]), str(k[1]))):
-        members = [r for r in runs if (r.env, r.budget) == (env, budget)]
+    for env, budget in sorted({(r.table_env, r.budget) for r in ok}, key=lambda k: (str(k[0]), str(k[1]))):
+        members = [r for r in runs if (r.table_env, r.budget) == (env, budget)]
         seeds = sorted({r.seed for r in members if r.seed is not None and r.status == "ok"})
         groups.append(ClaimGroup(env, budget, seeds, [judge(c, members, warnings) for c in claims]))
     return groups, list(dict.fromkeys(warnings))

@@ -96,7 +96,9 @@ def compose(overrides: Sequence[str] = (), return_hydra_config: bool = False) ->
 
 
 def read_config(path) -> DictConfig:
-    """A config file Hydra wrote (a run's ``config.yaml``), not resolved."""
+    """A config file Hydra wrote (a run's ``config.yaml``), not resolved (forsim's resolvers registered, so that
+    its ``${forsim.world:...}`` resolves)."""
+    register()
     return OmegaConf.load(path)
 
 

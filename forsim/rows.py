@@ -18,10 +18,16 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
-__all__ = ["IDENTITY", "Row", "ROWS", "TABLE_NAMES", "rows_of", "presets_of", "paradigm_pairs", "row_of"]
+__all__ = ["IDENTITY", "LATER_IDENTITY", "Row", "ROWS", "TABLE_NAMES", "rows_of", "presets_of", "paradigm_pairs",
+           "row_of"]
 
 # The identity columns of ``metrics.csv`` (what ran), in order.
-IDENTITY = ("experiment", "algo", "rollout", "others", "demos", "env", "budget", "seed")
+IDENTITY = ("experiment", "algo", "rollout", "others", "demos", "env", "world", "budget", "seed")
+# Identity columns a run may predate (``metrics.csv`` without them is still usable, and complete): each is then
+# taken from the run's ``.hydra/config.yaml``, or is this value where the config predates it too (before the
+# ``demos`` group, the driving logs were the closed-loop world's own: ``demos=matched``; before the ``world``
+# group, highway-env was the real domain).
+LATER_IDENTITY = {"demos": "matched", "world": "highway_env"}
 # The driving logs of the paper's rows: another domain's drivers (``conf/demos/human.yaml``), as Pluto's
 # nuPlan logs are to CARLA. ``demos=matched`` (the closed-loop world's own drivers) is an ablation row.
 PAPER_DEMOS = "human"

@@ -20,16 +20,20 @@ BASE = {"S-SW": 0.9, "S-WD": 5.0, "A-SW": 0.9, "CPK": 5.0, "RP": 800.0, "2D-TTC"
 N_I = len(table_metrics("I"))  # Table I's metric columns
 
 
-def make_run(folder, experiment, algo, rollout, others, seed, metrics=None, budget="small", demos="human"):
-    """A run folder: .hydra/config.yaml always, metrics.csv only when ``metrics`` is given."""
+def make_run(folder, experiment, algo, rollout, others, seed, metrics=None, budget="small", demos="human",
+             world=None):
+    """A run folder: .hydra/config.yaml always, metrics.csv only when ``metrics`` is given. ``world`` None: a run
+    from before the world group (no world key or column)."""
     (folder / ".hydra").mkdir(parents=True)
     (folder / ".hydra" / "config.yaml").write_text(
         f"experiment: {experiment or 'null'}\nseed: {seed}\nalgo:\n  name: {algo}\nrollout:\n  name: {rollout}\n"
         f"others:\n  name: {others}\ndemos:\n  name: {demos}\nenv:\n  name: highway\nbudget:\n  name: {budget}\n"
-        "cache_dir: ${oc.env:FORSIM_CACHE,outputs/cache}\n")
+        + ("" if world is None else f"world:\n  name: {world}\n")
+        + "cache_dir: ${oc.env:FORSIM_CACHE,outputs/cache}\n")
     if metrics is not None:
         row = {**BASE, **metrics, "experiment": experiment, "algo": algo, "rollout": rollout, "others": others,
-               "demos": demos, "env": "highway", "budget": budget, "seed": seed}
+               "demos": demos, "env": "highway", **({} if world is None else {"world": world}), "budget": budget,
+               "seed": seed}
         pd.DataFrame([row]).to_csv(folder / "metrics.csv", index=False)
 
 
@@ -202,6 +206,27 @@ def test_the_driving_logs_are_a_row_choice_and_reference_rows_are_not_ranked(tmp
     pd.read_csv(sweep / "il" / "metrics.csv").drop(columns=["demos"]).to_csv(sweep / "il" / "metrics.csv", index=False)
     runs = {r.path.name: r for r in find_runs([sweep])}
     assert runs["il"].status == "ok" and runs["il"].demos == "matched"
+
+
+def test_runs_of_the_two_real_domains_never_share_a_table(tmp_path):
+    """The same row and seed on highway-env (a run from before the world column) and on world=torch (world=auto's
+    choice, recorded unresolved in its config): two tables, env=highway and env=highway@torch."""
+    sweep = tmp_path / "sweep"
+    make_run(sweep / "il_env", "il", "il", "aligned", "stepwise", 0, {"CPK": 9.0})
+    make_run(sweep / "il_torch", "il", "il", "aligned", "stepwise", 0, {"CPK": 2.0}, world="torch")
+    config = sweep / "il_torch" / ".hydra" / "config.yaml"  # as world=auto records it: resolved when read
+    config.write_text(config.read_text().replace("world:\n  name: torch\n",
+                                                 "world:\n  name: ${forsim.world:${env.name}}\n"))
+    pd.read_csv(sweep / "il_torch" / "metrics.csv").drop(columns=["world"]).to_csv(
+        sweep / "il_torch" / "metrics.csv", index=False)
+    runs = {r.path.name: r for r in find_runs([sweep])}
+    assert (runs["il_env"].world, runs["il_torch"].world) == ("highway_env", "torch")
+    md = make_tables([sweep], figures=False, curves=False).markdown
+    assert "env=highway, budget=small" in md and "env=highway@torch, budget=small" in md
+    cpk = 2 + metric_keys().index("CPK")
+    for env, value in (("highway", "9.00"), ("highway@torch", "2.00")):  # each table holds its own run alone
+        table = md.split(f"(env={env}, budget=small; seeds 0)")[1]
+        assert cells(table, "Pluto")[cpk].strip("*<u/>") == value, env
 
 
 # --- errors ------------------------------------------------------------------------------------------

@@ -3,7 +3,7 @@
 
 Every *run folder* below the given folders is found (``runs``): a folder with ``metrics.csv`` (one row:
 the metric columns of the registry ``forsim.metrics.REGISTRY`` plus the identity columns
-``forsim.rows.IDENTITY``: ``experiment, algo, rollout, others, demos, env, budget, seed``) or, for a run that
+``forsim.rows.IDENTITY``: ``experiment, algo, rollout, others, demos, env, world, budget, seed``) or, for a run that
 failed or has not finished, with only ``.hydra/config.yaml`` (its identity is read from the config).
 A run folder that gives no identity is skipped, with the reason: ``metrics.csv``'s parse error or
 missing columns, and a missing or unreadable ``.hydra/config.yaml``.
@@ -11,7 +11,8 @@ missing columns, and a missing or unreadable ``.hydra/config.yaml``.
 Which tables (``aggregate``). A run belongs to every row whose choices it matches
 (``forsim.rows.row_of``: by what ran, not by the preset's name), so the one ForSim run (rift + aligned +
 stepwise) is Table I's ForSim row, Table II's Trajectory-Aligned row and Table III's Stepwise row.
-Runs of different ``env`` / ``budget`` make separate tables. For each (env, budget):
+Runs of different ``env`` / ``budget`` make separate tables, and so do runs of another real domain
+(``world=torch``: ``env=highway@torch``). For each (env, budget):
 
 - a table is produced when every one of its rows has a run (ok or failed);
 - if no table is complete, the table(s) with the most rows covered are, with dashes for the rest (so

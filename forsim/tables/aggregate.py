@@ -67,8 +67,8 @@ def choose_tables(runs: Sequence[Run], names: Sequence[str] | None = None
     package docstring; ``names``: only these tables (``--tables``). In table order, then env, budget."""
     usable = [r for r in runs if r.status != "skipped"]
     chosen = []
-    for env, budget in {(r.env, r.budget) for r in usable}:
-        group = [r for r in usable if (r.env, r.budget) == (env, budget)]
+    for env, budget in {(r.table_env, r.budget) for r in usable}:
+        group = [r for r in usable if (r.table_env, r.budget) == (env, budget)]
         covered = {t.name: len(covered_rows(t, group)) for t in TABLES}
         candidates = [t for t in TABLES if covered[t.name] and (names is None or t.name in names)]
         if names is None:
@@ -227,7 +227,7 @@ def build_tables(runs: Sequence[Run], names: Sequence[str] | None = None) -> lis
         members = []
         for r in runs:
             row = row_of(table.name, r.identity())
-            if r.status != "skipped" and (r.env, r.budget) == (env, budget) and row is not None:
+            if r.status != "skipped" and (r.table_env, r.budget) == (env, budget) and row is not None:
                 r.tables[table.name] = row.key
                 members.append(r)
         results.append(aggregate(table, members, env, budget))

@@ -34,15 +34,11 @@ import pandas as pd
 
 from forsim.config import run_config
 from forsim.metrics import episode_columns, metric_keys, metrics_csv_columns, run_identity
-from forsim.rows import IDENTITY
+from forsim.rows import IDENTITY, LATER_IDENTITY
 
 log = logging.getLogger(__name__)
 
 NOT_RUN = "no metrics.csv (failed or not run)"
-# Identity columns a run may predate (``metrics.csv`` without them is still usable): each is then taken
-# from the run's ``.hydra/config.yaml``, or is this value where the config predates it too (before the
-# ``demos`` group, the driving logs were the closed-loop world's own: ``demos=matched``).
-LATER_IDENTITY = {"demos": "matched"}
 
 
 @dataclass
@@ -56,6 +52,7 @@ class Run:
     others: str | None = None
     demos: str | None = None
     env: str | None = None
+    world: str | None = None
     budget: str | None = None
     seed: int | None = None
     metrics: dict[str, float] = field(default_factory=dict)
@@ -66,6 +63,12 @@ class Run:
 
     def identity(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in IDENTITY}
+
+    @property
+    def table_env(self) -> str | None:
+        """The env its tables are made for: ``env``, and ``@<world>`` beside it off highway-env (``highway@torch``),
+        so that runs of the two real domains never share a table's cells."""
+        return self.env if self.world in (None, "highway_env") else f"{self.env}@{self.world}"
 
 
 def _clean(value: Any) -> Any:
