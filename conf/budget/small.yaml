@@ -29,9 +29,10 @@ frea:                    # algo=frea's own stages (forsim.frea): what is left of
   iterations: 4
   steps_per_iteration: 256  # decision steps collected per PPO iteration (FREA's buffer: 2048 transitions)
   torch:                  # on world=torch (forsim.frea.feasibility.frea_budget): these replace the keys above
-    worlds: 64            # worlds collected from at once (the logs and each iteration's steps shared by them)
+    worlds: 32            # worlds collected from at once (the logs and each iteration's steps shared by them):
+                          # 32 x 64 steps, so a window (32 s from a fresh episode) covers most of an episode
     feasibility:
       steps: 4096
       updates: 2000
-    iterations: 32
+    iterations: 24
     steps_per_iteration: 2048  # FREA's buffer
