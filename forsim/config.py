@@ -171,11 +171,11 @@ def _frea_problems(get) -> list[str]:
         if not isinstance(value, int | float) or not value > 0:
             problems.append(f"{key}={value!r} must be > 0")
     counts = ("iterations", "steps_per_iteration", "feasibility.steps", "feasibility.updates")
+    on_torch = [f"budget.frea.torch.{k}" for k in (*counts, "worlds")]  # the world=torch values, where set
     for key in (*(f"budget.frea.{k}" for k in counts), "algo.feasibility.batch_size",
-                *(f"budget.frea.torch.{k}" for k in (*counts, "worlds"))):  # the world=torch values, where set
+                *(k for k in on_torch if get(k) is not None)):
         value = get(key)
-        if (value is not None or not key.startswith("budget.frea.torch.")) and (
-                isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             problems.append(f"{key}={value!r} must be a whole number (>= 1)")
     worlds, steps = get("budget.frea.torch.worlds"), get("budget.frea.torch.steps_per_iteration")
     steps = get("budget.frea.steps_per_iteration") if steps is None else steps

@@ -43,7 +43,8 @@ from tqdm.auto import tqdm
 
 from forsim.cache import atomic_write
 from forsim.demos import episode_seeds, process_workers, spawn_pool
-from forsim.envs.highway import GROUP, make_env
+from forsim.envs.batched import make_closed_loop_env
+from forsim.envs.highway import GROUP
 from forsim.envs.mix import is_mix
 from forsim.metrics import compute_metrics, episode_metrics, run_identity
 from forsim.models.planner import Planner
@@ -163,12 +164,12 @@ def _new_frames_batched(obs: TensorDictBase, worlds: torch.Tensor, frames: int, 
     return out
 
 
-def _step_rewards_batched(rows: pd.DataFrame, td: TensorDictBase, last_tick: np.ndarray) -> np.ndarray:
-    """:func:`_step_rewards` for the rows of several worlds (``rows._world``), ``last_tick [E]`` per world."""
-    drove = td[GROUP, "mask"].clone()
-    logged = torch.zeros(drove.shape[0], dtype=torch.bool)
-    logged[torch.as_tensor(np.unique(rows._world.to_numpy()), dtype=torch.int64)] = True
-    drove &= logged[:, None]  # a world whose episodes are all played steps on unlogged
+def _step_rewards_batched(rows: pd.DataFrame, td: TensorDictBase, last_tick: np.ndarray,
+                          worlds: torch.Tensor) -> np.ndarray:
+    """:func:`_step_rewards` for the rows of the logged worlds ``worlds [W]`` (``rows._world``), ``last_tick [E]``
+    per world (a world whose episodes are all played steps on unlogged: its rewards are not looked for)."""
+    drove = torch.zeros_like(td[GROUP, "mask"])
+    drove[worlds] = td[GROUP, "mask"][worlds]
     e, k = drove.nonzero(as_tuple=True)
     rewards = pd.Series(td["next", GROUP, "reward"][e, k, 0].numpy().astype(np.float64),
                         index=pd.MultiIndex.from_arrays([e.numpy(), td[GROUP, "vehicle_id"][e, k].numpy()]))
@@ -214,7 +215,7 @@ def run_episodes_batched(env, policy: TrafficPolicy, seeds: list[int], progress:
         worlds = torch.as_tensor(np.flatnonzero(active))
         rows = _new_frames_batched(obs, worlds, frames, episode, seed, env.world.scenario, tick + 1, dt,
                                    env.world.traffic.crashed.cpu(), env.frame_on_road.cpu())
-        rows["reward"] = _step_rewards_batched(rows, step, tick + frames)
+        rows["reward"] = _step_rewards_batched(rows, step, tick + frames, worlds)
         parts.append(rows.drop(columns="_world"))
         tick += frames
         done = obs["done"].reshape(-1).numpy() & active
@@ -237,15 +238,12 @@ def _play(cfg_plain: dict, planner, seeds: list[int], episodes: list[int], progr
 
     cfg = OmegaConf.create(cfg_plain)
     policy = TrafficPolicy(planner, cfg.model, mode="greedy") if isinstance(planner, Planner) else planner
-    if OmegaConf.select(cfg, "world.name") == "torch":  # every episode in one process, world.batch side by side
-        from forsim.envs.batched import make_batched_env
-
-        env = make_batched_env(cfg, batch=min(int(cfg.world.batch), len(seeds)), reward=cfg.reward,
-                               duration=float(cfg.budget.eval.duration))
+    batch = min(int(OmegaConf.select(cfg, "world.batch", default=1)), len(seeds))
+    env = make_closed_loop_env(cfg, batch, reward=cfg.reward, duration=float(cfg.budget.eval.duration))
+    if env.batch_size:  # world=torch: every episode in one process, world.batch side by side
         out = run_episodes_batched(env, policy, seeds, progress)
         out["episode"] = np.asarray(episodes)[out["episode"].to_numpy()]
         return out
-    env = make_env(cfg, reward=cfg.reward, duration=float(cfg.budget.eval.duration))
     return run_episodes(env, policy, seeds, progress, episodes)
 
 
