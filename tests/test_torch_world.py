@@ -1,8 +1,9 @@
 """The batched torch world (forsim.sim.traffic, forsim.envs.torch_world) against highway-env itself.
 
 Parity (issue 14, 4a-c): one IDM vehicle with the lateral controller; MOBIL's decision on 1,000 random states;
-whole highway-env episodes from the same seed, with and without a CBV driven into the AV (crashes, impacts).
-The Scene export against World.scene on the same states.
+whole highway-env episodes from the same seed, with and without a CBV driven into the AV (crashes, impacts), on
+the highway and on the merge (the sine ramp, the obstacle). The Scene export against World.scene on the same
+states.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from forsim.envs.torch_world import TorchWorld, check_covered, import_highway_env, import_vehicles
 from forsim.envs.world import World
 from forsim.sim import traffic as T
-from forsim.sim.road import lane_frame, network_keys, on_lane
+from forsim.sim.road import from_network, lane_frame, network_arrays, network_keys, on_lane
 from tests.conftest import compose_cfg
 
 F64 = torch.float64
@@ -168,10 +169,113 @@ def test_scene_export_is_world_scene_on_the_same_state():
 
 
 def test_uncovered_scenarios_are_refused_naming_the_fix():
-    for scenario in ("merge", "roundabout", "intersection"):
+    for scenario in ("roundabout", "intersection"):
         with pytest.raises(ValueError, match="world=highway_env"):
             check_covered(scenario)
     check_covered("highway")
+    check_covered("merge")
+    roundabout = World(compose_cfg("env=roundabout").env, seed=0)
+    with pytest.raises(ValueError, match="CircularLane"):
+        network_arrays(roundabout.road.network)
+
+
+def test_sine_lane_geometry_is_highway_envs():
+    """The merge ramp's ``SineLane`` as tensors: local coordinates, positions and headings equal highway-env's on
+    random points around it; the arc-length table is ``World``'s lane map table."""
+    world = World(compose_cfg("env=merge", "world=highway_env").env, seed=0)
+    network = world.road.network
+    keys = network_keys(network)
+    j = keys.index(("k", "b", 0))
+    lane = network.get_lane(keys[j])
+    assert type(lane).__name__ == "SineLane"
+    road = from_network(network, objects=world.road.objects)
+    rng = np.random.default_rng(0)
+    points = np.stack([rng.uniform(140, 240, 200), rng.uniform(0, 16, 200)], -1)
+    lon, lat = lane_frame(road, torch.as_tensor(points)[None])
+    expected = np.array([lane.local_coordinates(p) for p in points])
+    np.testing.assert_allclose(lon[0, :, j].numpy(), expected[:, 0], atol=1e-9)
+    np.testing.assert_allclose(lat[0, :, j].numpy(), expected[:, 1], atol=1e-9)
+    u = torch.as_tensor(rng.uniform(0, lane.length, (1, 50)))
+    lanes = torch.full_like(u, j, dtype=torch.int64)
+    np.testing.assert_allclose(road.position(lanes, u, 0.7)[0].numpy(),
+                               np.array([lane.position(float(x), 0.7) for x in u[0]]), atol=1e-9)
+    np.testing.assert_allclose(road.heading_at(lanes, u)[0].numpy(),
+                               np.array([lane.heading_at(float(x)) for x in u[0]]), atol=1e-12)
+    table = world._map
+    assert road.arc_length[0, j].item() == pytest.approx(table.length[j], abs=1e-9)
+    assert bool(road.forbidden[0, j]) and not bool(road.forbidden[0, keys.index(("a", "b", 0))])
+    assert road.obstacle_xy[0].tolist() == [list(o.position) for o in world.road.objects]
+
+
+def _drive_merger_into_obstacle(world: World, e: int, acc, steer, override) -> dict | None:
+    """Past x = 235 m (on the acceleration lane), full throttle straight on into the obstacle at its end."""
+    merger = world.vehicles[-1]
+    if merger.position[0] <= 235 or merger.crashed:
+        return None
+    control = (4.0, float(np.clip(-0.5 * merger.heading, -0.2, 0.2)))
+    n = world._id(merger)
+    acc[e, n], steer[e, n], override[e, n] = control[0], control[1], True
+    return {n: control}
+
+
+def test_whole_merge_episodes_from_the_same_seed():
+    """(c) on the merge: reset from a highway-env seed gives ``MergeGenericEnv``'s initial state (the AV, the tried
+    spawns, the merging vehicle; lanes, timers, target speeds), and every trajectory stays within 1e-3 m of
+    highway-env's for 15 s: the merging vehicle along the sine ramp, then braking behind the obstacle (seed 1) or
+    driven into it (seed 2: the impact, the crash)."""
+    cfg = compose_cfg("env=merge", "world=highway_env")
+    seeds = [1, 2]
+    tw = TorchWorld(cfg.env, batch=len(seeds), dtype=F64)
+    tw.reset(seeds)
+    worlds = [World(cfg.env, seed=s) for s in seeds]
+    for e, world in enumerate(worlds):
+        ids, xy = _positions(world)
+        assert np.abs(_torch_positions(tw, e, ids) - xy).max() < 1e-9
+        keys = world._map.keys
+        assert tw.traffic.lane[e, ids].tolist() == [keys.index(tuple(v.lane_index)) for v in world.vehicles]
+        assert int(tw.traffic.alive[e].sum()) == len(ids)
+        for v, n in zip(world.vehicles, ids, strict=True):
+            assert tw.traffic.delta[e, n].item() == v.DELTA
+            assert tw.traffic.timer[e, n].item() == pytest.approx(v.timer, abs=1e-12)
+            assert tw.traffic.target_speed[e, n].item() == pytest.approx(v.target_speed, abs=1e-12)
+    errors, ramp = [], set()
+    for _ in range(150):
+        acc = torch.zeros(len(seeds), tw.capacity, dtype=F64)
+        steer, override = torch.zeros_like(acc), torch.zeros_like(acc, dtype=torch.bool)
+        for e, world in enumerate(worlds):
+            world.step_frame(_drive_merger_into_obstacle(world, e, acc, steer, override) if e == 1 else None)
+            ramp.add((e, world.vehicles[-1].lane_index))
+        tw.step_frame(acc, steer, override)
+        for e, world in enumerate(worlds):
+            ids, xy = _positions(world)
+            errors.append(np.abs(_torch_positions(tw, e, ids) - xy).max())
+            assert tw.traffic.crashed[e, ids].tolist() == [v.crashed for v in world.vehicles]
+    assert max(errors) < 1e-3
+    assert {(e, ("k", "b", 0)) for e in (0, 1)} <= ramp  # both mergers drove the sine lane
+    merger = [w.vehicles[-1] for w in worlds]
+    assert not merger[0].crashed and merger[0].speed < 1.0 and merger[0].lane_index == ("b", "c", 2)  # stopped
+    assert merger[1].crashed and not worlds[1].av.crashed
+
+
+def test_merge_scene_export_is_world_scene_on_the_same_state():
+    """The merge's Scene from either world: the sine ramp resampled by arc length, the 8 nearest of its 9 lanes."""
+    cfg = compose_cfg("env=merge", "world=highway_env")
+    world = World(cfg.env, seed=3)
+    for _ in range(40):
+        world.step_frame()
+    assert world.vehicles[-1].lane_index == ("k", "b", 0)
+    ids = world.ids()
+    expected = world.scene({int(ids[-1]): 0})
+    tw = TorchWorld(cfg.env, batch=1, dtype=F64)
+    tw.reset([3])
+    import_highway_env(world, tw)
+    cbv = torch.tensor([[int(ids[-1]), -1]])
+    got = tw.scene(cbv)[0]
+    for name in ("agents", "lanes", "lane_s0", "lane_length", "lane_width", "lane_speed_limit", "time"):
+        assert torch.allclose(getattr(got, name), getattr(expected, name), atol=1e-3), name
+    for name in ("agent_valid", "role", "cbv_slot", "agent_id", "lane_point_valid", "lane_valid", "lane_left",
+                 "lane_right", "lane_successor", "lane_branches", "agent_route"):
+        assert torch.equal(getattr(got, name), getattr(expected, name)), name
 
 
 def test_neighbour_table_is_highway_envs_neighbour_vehicles():
@@ -255,7 +359,7 @@ def test_batched_evaluation_logs_what_highway_env_evaluation_logs():
 def test_world_torch_with_a_scenario_it_does_not_model_is_a_config_error():
     from forsim.config import ConfigError, validate
 
-    for env in ("merge", "mix"):
+    for env in ("roundabout", "mix"):
         with pytest.raises(ConfigError, match="use world=highway_env"):
             validate(compose_cfg("world=torch", f"env={env}"))
     with pytest.raises(ConfigError, match="world.batch"):

@@ -32,7 +32,6 @@ from forsim.envs.torch_world import TorchWorld
 from forsim.reward import RewardModel, transition_reward
 from forsim.scene import Scene
 from forsim.sim.pid import PIDController
-from forsim.sim.road import take_lanes
 
 # Who drives the CBVs on the batched world: the policy's trajectories (PID-tracked), the world's IDM/MOBIL, or a
 # policy's (acceleration, steering) directly (algo=frea): forsim.envs.highway.CBV_CONTROLS, all of them.
@@ -311,7 +310,7 @@ class BatchedTrafficEnv(EnvBase):
             freed = self.selector.release(xy, t.alive, t.crashed, ~on_road)
         before = self.selector.slots.clone()
         vel = t.speed[..., None] * torch.stack((torch.cos(t.yaw), torch.sin(t.yaw)), -1)
-        ref_yaw = take_lanes(self.world.road.heading, t.lane[:, :1])[:, 0]
+        ref_yaw = self.world.av_lane_heading()
         available = t.alive & ~t.crashed & on_road
         available[:, 0] = False
         skip = freed if worlds is None else freed | ~worlds[:, None]

@@ -6,16 +6,26 @@
 lateral controller, on the kinematic bicycle shared with the virtual world); the CBVs may be overridden by an
 ``(acceleration, steering)`` control per frame, as ``World.step_frame``'s ``overrides``.
 
-Covered scenarios: ``highway`` (highway-env's ``highway-v0``: ``RoadNetwork.straight_road_network``, straight
-lanes of 10 km with speed limit 30 m/s). The merge's ramp is a ``SineLane`` and the junctions need
-highway-env's priorities and routes: ``world=torch`` with those is a config error (:func:`check_covered`).
+Covered scenarios (:data:`COVERED`), each with its road and its spawning:
 
-Spawning (:func:`spawn_highway`) replays ``HighwayEnv._create_vehicles`` with the same random generator
-highway-env seeds in ``reset(seed)`` (``gymnasium.utils.seeding.np_random``), draw for draw: the AV by
-``Vehicle.create_random(speed=25, lane_id=initial_lane_id, spacing=ego_spacing)``, then ``vehicles_count``
-vehicles by ``IDMVehicle.create_random(spacing=1 / vehicles_density)`` and ``randomize_behavior`` (the IDM
-exponent). The same seed therefore gives the same initial state as highway-env's (tested). Draws are per
-episode on the host (a few hundred numbers); the frames run on ``device``.
+- ``highway`` (highway-env's ``highway-v0``): ``RoadNetwork.straight_road_network(lanes_count, speed_limit=30)``,
+  straight lanes of 10 km. :func:`spawn_highway` replays ``HighwayEnv._create_vehicles``: the AV by
+  ``Vehicle.create_random(speed=25, lane_id=initial_lane_id, spacing=ego_spacing)``, then ``vehicles_count``
+  vehicles by ``IDMVehicle.create_random(spacing=1 / vehicles_density)`` and ``randomize_behavior`` (the IDM
+  exponent).
+- ``merge`` (highway-env's ``merge-generic-v0``): ``MergeGenericEnv._make_road``'s highway of ``lanes_count``
+  lanes in three sections, joined on the right by the on-ramp (a straight approach, a converging ``SineLane``, a
+  parallel acceleration lane, all ``forbidden``) and the ``Obstacle`` at the acceleration lane's end.
+  :func:`spawn_merge` replays ``MergeGenericEnv._make_vehicles``: the AV on the rightmost highway lane at 30 m,
+  ``vehicles_count`` tries of 10 draws each for the others (15 m apart per lane), the merging vehicle on the ramp.
+
+Both replay highway-env's draws with the same random generator highway-env seeds in ``reset(seed)``
+(``gymnasium.utils.seeding.np_random``), draw for draw, so the same seed gives the same initial state as
+highway-env's (tested). The roads are built by highway-env's own road code once per road configuration
+(:func:`scenario_road`) and read into tensors (:func:`forsim.sim.road.network_arrays`). Draws are per episode on
+the host (a few hundred numbers); the frames run on ``device``. The roundabout's and the intersection's arcs
+(``CircularLane``) and their priorities and routes stay with highway-env: ``world=torch`` with those is a config
+error (:func:`check_covered`).
 
 Vehicle slot ``n`` of a world is the vehicle's id (0 is the AV, then highway-env's ``road.vehicles`` order),
 as ``World``'s ids. The Scene export follows ``World.scene`` field by field (agent choice and order, history,
@@ -24,7 +34,9 @@ the lane crop), so a policy sees the same Scene from either world (tested on imp
 
 from __future__ import annotations
 
+import functools
 import math
+import types
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -45,20 +57,37 @@ from forsim.scene import (
     Scene,
 )
 from forsim.sim.bicycle import VEHICLE_LENGTH, VEHICLE_WIDTH
-from forsim.sim.road import Road, lane_distance, lane_frame, on_lane, take_lanes
+from forsim.sim.road import (
+    LANE_FIELDS,
+    OBSTACLE_FIELDS,
+    arc_length_at,
+    centre_points,
+    closest_lane,
+    lane_distance,
+    lane_frame,
+    network_arrays,
+    on_lane,
+    road_from_arrays,
+    take_lanes,
+)
 from forsim.sim.traffic import DEFAULT_DRIVER, DELTA_RANGE, DRIVER_FIELDS, Traffic, advance, decide
 
 # The scenarios the batched world models (cfg.env.name); the others stay with highway-env.
-COVERED = ("highway",)
+COVERED = ("highway", "merge")
 DTYPES = {"float32": torch.float32, "float64": torch.float64}  # world.dtype
-# highway-env's highway-v0 road: RoadNetwork.straight_road_network(lanes_count, speed_limit=30)
-LANE_LENGTH = 10000.0  # [m] straight_road_network's default length
 LANE_WIDTH = 4.0  # [m] StraightLane.DEFAULT_WIDTH
 SPEED_LIMIT = 30.0  # [m/s] HighwayEnv._create_road's speed_limit
 EGO_SPEED = 25.0  # [m/s] HighwayEnv._create_vehicles spawns the ego at this speed
-EGO_TARGET_SPEED = 25.0  # [m/s] MDPVehicle's nearest target speed (DEFAULT_TARGET_SPEEDS 20, 25, 30) to 25
+MDP_TARGET_SPEEDS = (20.0, 25.0, 30.0)  # [m/s] MDPVehicle.DEFAULT_TARGET_SPEEDS: the ego's target is the nearest
 SPAWN_SPEED_RANGE = (0.7, 0.8)  # Vehicle.create_random: speed uniform in this range times the speed limit
 LANE_CHANGE_DELAY = 1.0  # [s] IDMVehicle.LANE_CHANGE_DELAY: the timer starts at (x + y) pi mod this
+# MergeGenericEnv._make_vehicles
+MERGE_EGO_LON = 30.0  # [m] the ego's position on the rightmost highway lane
+MERGE_EGO_SPEED = 30.0  # [m/s]
+MERGE_SAFE_DISTANCE = 15.0  # [m] "safe distance to spawn vehicles from each other", per lane
+MERGE_TRIES = 10  # draws of (lane, position) per vehicle before it is given up
+MERGE_SPEED, MERGE_SPEED_SPREAD = 30.0, 2.0  # [m/s] the others: 30 + uniform(-2, 2)
+MERGER_LON_AHEAD, MERGER_SPEED, MERGER_TARGET_SPEED = 30.0, 20.0, 30.0  # [m, m/s, m/s] the vehicle on the ramp
 
 
 def check_covered(scenario: str) -> None:
@@ -68,26 +97,78 @@ def check_covered(scenario: str) -> None:
                          f"junction rules stay with highway-env): use world=highway_env for it")
 
 
-def highway_road(lanes: int, slots: int, dtype: torch.dtype, device) -> dict[str, np.ndarray]:
-    """highway-v0's road with ``lanes`` lanes as the fields of a one-world :class:`Road`, padded to ``slots``."""
-    out = {"start": np.zeros((slots, 2)), "direction": np.tile([1.0, 0.0], (slots, 1)),
-           "length": np.zeros(slots), "width": np.zeros(slots), "speed_limit": np.zeros(slots)}
-    out.update({k: np.full(slots, -1) for k in ("left", "right", "successor", "edge")})
-    out["valid"] = np.arange(slots) < lanes
-    for i in range(lanes):
-        out["start"][i] = (0.0, i * LANE_WIDTH)
-        out["length"][i], out["width"][i], out["speed_limit"][i] = LANE_LENGTH, LANE_WIDTH, SPEED_LIMIT
-        out["left"][i] = i - 1 if i > 0 else -1
-        out["right"][i] = i + 1 if i + 1 < lanes else -1
-        out["edge"][i] = 0
+def _config_key(config: Mapping) -> tuple:
+    return tuple(sorted((k, v) for k, v in config.items() if isinstance(v, (int, float, str, bool, type(None)))))
+
+
+def merge_config(config: Mapping) -> dict:
+    """``MergeGenericEnv``'s configuration with ``config``'s keys over its defaults (its section lengths)."""
+    from highway_env.envs.merge_env import MergeGenericEnv
+
+    return {**MergeGenericEnv.default_config(), **config}
+
+
+@functools.lru_cache(maxsize=256)
+def _scenario_road(scenario: str, key: tuple) -> tuple[Any, list]:
+    from highway_env.road.road import RoadNetwork
+
+    config = dict(key)
+    if scenario == "highway":  # HighwayEnv._create_road
+        return RoadNetwork.straight_road_network(int(config["lanes_count"]), speed_limit=SPEED_LIMIT), []
+    from highway_env.envs.merge_env import MergeGenericEnv
+
+    # MergeGenericEnv._make_road reads only the config and the generator (which it draws nothing from)
+    env = types.SimpleNamespace(config=merge_config(config), np_random=np.random.default_rng(0))
+    MergeGenericEnv._make_road(env)
+    return env.road.network, list(env.road.objects)
+
+
+def scenario_road(scenario: str, config: Mapping) -> tuple[Any, list]:
+    """highway-env's ``RoadNetwork`` and static objects of ``scenario`` on highway-env config ``config``, built by
+    highway-env's own road code (``HighwayEnv._create_road``, ``MergeGenericEnv._make_road``), once per config."""
+    return _scenario_road(scenario, _config_key(config))
+
+
+@functools.lru_cache(maxsize=256)
+def _road_arrays(scenario: str, key: tuple, slots: int, points: int) -> dict[str, np.ndarray]:
+    network, objects = _scenario_road(scenario, key)
+    return network_arrays(network, slots, points, objects)
+
+
+def road_arrays(scenario: str, config: Mapping, slots: int | None = None,
+                points: int | None = None) -> dict[str, np.ndarray]:
+    """:func:`scenario_road` as the fields of a one-world :class:`Road` (``network_arrays``), padded to ``slots``
+    lane slots and ``points`` table points; cached (read-only arrays)."""
+    return _road_arrays(scenario, _config_key(config), slots, points)
+
+
+def mdp_target_speed(speed: float) -> float:
+    """``MDPVehicle``'s target speed for a start speed: the nearest of ``MDP_TARGET_SPEEDS`` (``speed_to_index``)."""
+    speeds = np.array(MDP_TARGET_SPEEDS)
+    x = (speed - speeds[0]) / (speeds[-1] - speeds[0])
+    return float(speeds[int(np.clip(np.round(x * (len(speeds) - 1)), 0, len(speeds) - 1))])
+
+
+def _empty_spawn(capacity: int) -> dict[str, np.ndarray]:
+    out = {k: np.zeros(capacity) for k in ("x", "y", "yaw", "speed", "target_speed", "timer")}
+    out["delta"] = np.full(capacity, DEFAULT_DRIVER["delta"])
+    out["alive"] = np.zeros(capacity, bool)
     return out
+
+
+def _place(out: dict[str, np.ndarray], n: int, xy, speed: float, target_speed: float) -> None:
+    """Vehicle ``n`` at ``xy`` with heading 0 (``Vehicle.__init__``), its MOBIL timer seeded as ``IDMVehicle``'s."""
+    out["x"][n], out["y"][n], out["speed"][n], out["target_speed"][n] = xy[0], xy[1], speed, target_speed
+    out["timer"][n] = ((xy[0] + xy[1]) * np.pi) % LANE_CHANGE_DELAY
+    out["alive"][n] = True
 
 
 def spawn_highway(seed: int, config: Mapping, capacity: int) -> dict[str, np.ndarray]:
     """``HighwayEnv._create_vehicles`` for highway-env seed ``seed`` (module docstring), as arrays ``[capacity]``.
 
     ``config``: highway-env keys ``lanes_count``, ``vehicles_count``, ``vehicles_density``, ``initial_lane_id``,
-    ``ego_spacing``. Returns ``x, y, yaw, speed, lane, target_speed, timer, delta`` and ``alive``.
+    ``ego_spacing``. Returns ``x, y, yaw, speed, target_speed, timer, delta`` and ``alive`` (the lanes are the
+    closest, as ``Vehicle.__init__``'s: :meth:`TorchWorld.reset` finds them).
     """
     rng, _ = seeding.np_random(int(seed))
     lanes, count = int(config["lanes_count"]), int(config["vehicles_count"])
@@ -95,10 +176,7 @@ def spawn_highway(seed: int, config: Mapping, capacity: int) -> dict[str, np.nda
         raise ValueError(f"{count} vehicles and the AV do not fit the world's {capacity} vehicle slots")
     froms, tos = ["0"], ["1"]  # straight_road_network's nodes: the draws below choose among them as highway-env
     x_max = None
-    out = {k: np.zeros(capacity) for k in ("x", "y", "yaw", "speed", "target_speed", "timer")}
-    out["lane"] = np.zeros(capacity, np.int64)
-    out["delta"] = np.full(capacity, DEFAULT_DRIVER["delta"])
-    out["alive"] = np.zeros(capacity, bool)
+    out = _empty_spawn(capacity)
     for n in range(count + 1):
         ego = n == 0
         rng.choice(froms)
@@ -112,14 +190,47 @@ def spawn_highway(seed: int, config: Mapping, capacity: int) -> dict[str, np.nda
         x0 = 3 * offset if x_max is None else x_max
         x0 += offset * rng.uniform(0.9, 1.1)
         x_max = x0 if x_max is None else max(x_max, x0)
-        y = lane * LANE_WIDTH
-        out["x"][n], out["y"][n], out["speed"][n], out["lane"][n] = x0, y, speed, lane
-        out["target_speed"][n] = EGO_TARGET_SPEED if ego else speed
-        out["timer"][n] = ((x0 + y) * np.pi) % LANE_CHANGE_DELAY
+        _place(out, n, (x0, lane * LANE_WIDTH), speed, mdp_target_speed(speed) if ego else speed)
         if not ego:
             out["delta"][n] = rng.uniform(*DELTA_RANGE)
-        out["alive"][n] = True
     return out
+
+
+def spawn_merge(seed: int, config: Mapping, capacity: int) -> dict[str, np.ndarray]:
+    """``MergeGenericEnv._make_vehicles`` for highway-env seed ``seed`` (module docstring), as :func:`spawn_highway`'s
+    arrays: the AV, the vehicles placed within ``MERGE_TRIES`` draws each, then the merging vehicle on the ramp
+    (their order in ``road.vehicles``). No ``randomize_behavior``: the merge's vehicles keep IDM's class exponent."""
+    rng, _ = seeding.np_random(int(seed))
+    config = merge_config(config)
+    lanes, count = int(config["lanes_count"]), int(config["vehicles_count"])
+    if count + 2 > capacity:
+        raise ValueError(f"{count} vehicles, the AV and the merging vehicle do not fit the world's {capacity} "
+                         "vehicle slots")
+    network, _ = scenario_road("merge", config)
+    max_pos = config["before_merge_length"] + config["converge_merge_length"] + config["parallel_merge_length"]
+    out = _empty_spawn(capacity)
+    _place(out, 0, network.get_lane(("a", "b", lanes - 1)).position(MERGE_EGO_LON, 0.0), MERGE_EGO_SPEED,
+           mdp_target_speed(MERGE_EGO_SPEED))
+    spawned: dict[int, list[float]] = {i: [] for i in range(lanes)}
+    spawned[lanes - 1].append(MERGE_EGO_LON)
+    n = 1
+    for _ in range(count):
+        for _ in range(MERGE_TRIES):
+            lane = int(rng.integers(lanes))
+            lon = rng.uniform(0, max_pos)
+            if all(abs(lon - p) > MERGE_SAFE_DISTANCE for p in spawned[lane]):
+                speed = MERGE_SPEED + rng.uniform(-MERGE_SPEED_SPREAD, MERGE_SPEED_SPREAD)
+                _place(out, n, network.get_lane(("a", "b", lane)).position(lon, 0.0), speed, speed)
+                spawned[lane].append(lon)
+                n += 1
+                break
+    _place(out, n, network.get_lane(("j", "k", 0)).position(MERGE_EGO_LON + MERGER_LON_AHEAD, 0.0), MERGER_SPEED,
+           MERGER_TARGET_SPEED)
+    return out
+
+
+SPAWN = {"highway": spawn_highway, "merge": spawn_merge}  # scenario -> its spawning
+EXTRA_VEHICLES = {"highway": 1, "merge": 2}  # vehicles beside vehicles_count: the AV (and the merge's merger)
 
 
 def _largest(spec: Any) -> float:
@@ -207,7 +318,7 @@ class HumanDrivers:
 
 
 class TorchWorld:
-    """``E`` highway-env highway worlds in batched torch (module docstring).
+    """``E`` highway-env worlds of one covered scenario in batched torch (module docstring).
 
     Args:
         env_cfg: ``cfg.env`` (``name``/``scenario``, ``dt``, ``decision_period``, ``duration``, ``highway``,
@@ -242,8 +353,14 @@ class TorchWorld:
         self.spacing, self.crop_back = float(scene["lane_spacing"]), float(scene["crop_back"])
         self.points = lane_points(scene)
         self.pad_points = self.points if pad_points is None else int(pad_points)
-        self.lane_slots = max(int(_largest(self.road_spec.get("lanes_count", self.config.get("lanes_count", 4)))), 1)
-        self.capacity = int(_largest(self.road_spec.get("vehicles_count", self.config.get("vehicles_count", 0)))) + 1
+        # The largest road any episode may draw fixes the lane slots and table points of every world's road.
+        largest = {**self.config, **{k: _largest(v) for k, v in self.road_spec.items()}}
+        for key in ("lanes_count", "vehicles_count"):
+            if key in largest:
+                largest[key] = int(largest[key])
+        biggest = road_arrays(self.scenario, largest)
+        self.lane_slots, self.table_points = int(biggest["valid"].sum()), biggest["arc_s"].shape[1]
+        self.capacity = int(largest.get("vehicles_count", 0)) + EXTRA_VEHICLES[self.scenario]
         E, N = self.E, self.capacity
         zeros = torch.zeros(E, N, dtype=dtype, device=self.device)
         lanes0 = torch.zeros(E, N, dtype=torch.int64, device=self.device)
@@ -259,13 +376,7 @@ class TorchWorld:
             **{k: torch.full((E, N), DEFAULT_DRIVER[k], dtype=dtype, device=self.device) for k in DRIVER_FIELDS},
             batch_size=[E, N], device=self.device,
         )
-        road = highway_road(self.lane_slots, self.lane_slots, dtype, self.device)
-
-        def field(value: np.ndarray) -> torch.Tensor:  # one world's road field, repeated for the E worlds
-            kind = {"b": torch.bool, "i": torch.int64}.get(np.asarray(value).dtype.kind, dtype)
-            return torch.as_tensor(value, device=self.device, dtype=kind)[None].expand(E, *np.shape(value)).clone()
-
-        self.road = Road(**{k: field(v) for k, v in road.items()}, batch_size=[E], device=self.device)
+        self.road = road_from_arrays([biggest] * E, dtype, self.device)
         self.frame = torch.zeros(E, dtype=torch.int64, device=self.device)
         self.seeds = torch.full((E,), -1, dtype=torch.int64, device=self.device)
         self.overridden = false.clone()
@@ -290,21 +401,24 @@ class TorchWorld:
             # World.reset's order of draws: the road (the domain's stream), highway-env's spawn, the drivers
             rng = np.random.default_rng(seed)
             config = {**self.config, **{key: draw(spec, rng) for key, spec in self.road_spec.items()}}
-            drawn.append(spawn_highway(seed, config, self.capacity))
-            roads.append(highway_road(int(config["lanes_count"]), self.lane_slots, self.dtype, self.device))
+            drawn.append(SPAWN[self.scenario](seed, config, self.capacity))
+            roads.append(road_arrays(self.scenario, config, self.lane_slots, self.table_points))
             if self.drivers is not None:
                 drivers.append(self.drivers.draw(rng, int(drawn[-1]["alive"].sum())))
         stacked = {k: torch.as_tensor(np.stack([d[k] for d in drawn]), device=self.device) for k in drawn[0]}
         envs = envs.to(self.device)
-        for name in ("start", "direction", "length", "width", "speed_limit", "left", "right", "successor", "edge",
-                     "valid"):
+        for name in LANE_FIELDS + OBSTACLE_FIELDS:
             field = getattr(self.road, name)
             field[envs] = torch.as_tensor(np.stack([r[name] for r in roads]), device=self.device).to(field.dtype)
         t = self.traffic
         for name in ("x", "y", "yaw", "speed", "target_speed", "timer", "delta"):
             getattr(t, name)[envs] = stacked[name].to(getattr(t, name).dtype)
-        t.lane[envs] = stacked["lane"]
-        t.target_lane[envs] = stacked["lane"]
+        # Vehicle.__init__: the lane is the closest one (with heading); ControlledVehicle targets it
+        road = self.road[envs]
+        lon, lat = lane_frame(road, t.xy[envs])
+        lane = closest_lane(road, lon, lat, t.yaw[envs])
+        t.lane[envs] = lane
+        t.target_lane[envs] = lane
         t.alive[envs] = stacked["alive"]
         for name in ("acc", "steer"):
             getattr(t, name)[envs] = 0.0
@@ -324,6 +438,12 @@ class TorchWorld:
     def time(self) -> torch.Tensor:
         """``[E]`` seconds since each world's reset."""
         return self.frame.to(self.dtype) * self.dt
+
+    def av_lane_heading(self) -> torch.Tensor:
+        """``[E]`` the heading [rad] of each AV's lane where the AV is (``lane.heading_at(lon)``)."""
+        lane = self.traffic.lane[:, :1]
+        lon, _ = lane_frame(self.road, self.traffic.xy[:, :1])
+        return self.road.heading_at(lane, lon.gather(2, lane[..., None])[..., 0])[:, 0]
 
     def av_on_road(self) -> torch.Tensor:
         """``[E]`` bool: the AV is on its lane (highway-env's ``vehicle.on_road``)."""
@@ -445,8 +565,9 @@ class TorchWorld:
                      time=self.time.float(), agent_route=route, batch_size=[E], **lanes)
 
     def _crop_lanes(self) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """The Scene's lane fields ``[E, L, P]`` around each AV, as ``World``'s ``_LaneMap.crop`` on straight lanes,
-        and ``remap [E, La + 1]``: each lane slot's index in the Scene (-1 if not kept; the last entry maps -1)."""
+        """The Scene's lane fields ``[E, L, P]`` around each AV, as ``World``'s ``_LaneMap.crop`` (each lane resampled
+        by arc length in its centre-line table), and ``remap [E, La + 1]``: each lane slot's index in the Scene
+        (-1 if not kept; the last entry maps -1)."""
         road, t = self.road, self.traffic
         E, La, L, P, own = self.E, self.lane_slots, self.max_lanes, self.pad_points, self.points
         dev = self.device
@@ -454,12 +575,13 @@ class TorchWorld:
         lon, lat = lon[:, 0].double(), lat[:, 0].double()
         distance = lane_distance(road, lon[:, None], lat[:, None])[:, 0]
         grid = self.spacing * torch.arange(own, device=dev, dtype=torch.float64)
-        s = (lon - self.crop_back)[..., None] + grid  # [E, La, own]
-        length = road.length.double()[..., None]
+        s_av = arc_length_at(road, lon.to(road.length.dtype)).double()
+        s = (s_av - self.crop_back)[..., None] + grid  # [E, La, own]
+        length = road.arc_length.double()[..., None]
         eps = 1e-3 * self.spacing
         point_ok = (s + self.spacing > eps) & (s - self.spacing < length - eps)
         s = torch.minimum(s.clamp(min=0.0), length)
-        xy = road.start.double()[:, :, None] + s[..., None] * road.direction.double()[:, :, None]  # [E, La, own, 2]
+        xy = centre_points(road, s.to(road.arc_s.dtype)).double()  # [E, La, own, 2]
         candidate = (point_ok.sum(-1) >= 2) & road.valid
         rank = torch.where(candidate, distance, math.inf)
         kept = torch.sort(rank, dim=1, stable=True).indices[:, :L]  # [E, min(La, L)]
@@ -498,7 +620,7 @@ class TorchWorld:
             lane_speed_limit=take(road.speed_limit, 0.0, torch.float32),
             lane_left=remapped(road.left), lane_right=remapped(road.right), lane_successor=remapped(road.successor),
             lane_branches=torch.full((E, L, MAX_BRANCHES), -1, dtype=torch.int64, device=dev),
-            lane_s0=s0, lane_length=take(road.length, 0.0, torch.float32),
+            lane_s0=s0, lane_length=take(road.arc_length, 0.0, torch.float32),
         )
         return fields, remap
 

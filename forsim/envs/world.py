@@ -53,7 +53,6 @@ import highway_env  # noqa: F401 - registers the highway-env environments with g
 import numpy as np
 import torch
 from highway_env.envs.intersection_env import IntersectionEnv
-from highway_env.road.lane import StraightLane
 from highway_env.utils import class_from_path
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -69,13 +68,13 @@ from forsim.scene import (
     ROUTE_LANES,
     Scene,
 )
+from forsim.sim.road import centre_table, table_points
 
 # Scenario names -> highway-env ids. The junctions are highway-env's, with the AV given the route
 # highway-env plans for its ego vehicle: the roundabout's from the south entry to the north exit
 # (``plan_route_to("nxs")``), the intersection's from the south approach to ``highway.destination``.
 SCENARIOS = {"highway": "highway-v0", "merge": "merge-v0", "roundabout": "roundabout-generic-v0",
              "intersection": "intersection-v0"}
-CURVED_SAMPLE_STEP = 0.5  # [m] between samples of a curved lane's centre line in the per-episode table
 
 Control = tuple[float, float]  # (acceleration [m/s^2], front-wheel steering [rad])
 
@@ -134,10 +133,8 @@ class _LaneMap:
         tab_lon, tab_s, tab_xy, offsets, lengths = [], [], [], [], []
         offset = 0.0
         for lane in self.lanes:
-            n = 2 if type(lane) is StraightLane else max(2, math.ceil(lane.length / CURVED_SAMPLE_STEP) + 1)
-            lon = np.linspace(0.0, lane.length, n)
-            xy = np.array([lane.position(float(u), 0.0) for u in lon], dtype=np.float64)
-            s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+            table = centre_table(lane, table_points(lane))  # the same table as the batched road's
+            lon, s, xy = table["lon"], table["s"], table["xy"]
             tab_lon.append(lon)
             tab_s.append(s)
             tab_xy.append(xy)

@@ -135,6 +135,7 @@ def sat_collisions(
     displacement: torch.Tensor,
     reach: torch.Tensor,
     valid: torch.Tensor,
+    static: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """highway-env's collision step, ``Road.step``'s ``vehicle.handle_collisions(other, dt)`` for every pair
     ``i < j`` of a set of vehicles in order, batched.
@@ -152,24 +153,28 @@ def sat_collisions(
 
     ``intersecting`` crashes both. ``will_intersect`` gives ``a`` the impact ``+translation / 2`` and ``b``
     ``-translation / 2`` (applied in the next ``Vehicle.step``, which then marks them crashed); a vehicle in
-    several such pairs keeps the last pair's, in highway-env's loop order.
+    several such pairs keeps the last pair's, in highway-env's loop order. Boxes marked ``static`` (highway-env's
+    ``Obstacle``s: put them last, as ``road.objects`` are checked after the vehicles) are never paired with each
+    other and take no impact; their partner takes the whole translation, not half.
 
     Args:
         boxes: ``[..., N, 5]``; displacement: ``[..., N, 2]`` each vehicle's ``velocity * dt`` [m];
-        reach: ``[..., N]`` ``speed * dt`` [m]; valid: ``[..., N]`` bool.
+        reach: ``[..., N]`` ``speed * dt`` [m]; valid, static: ``[..., N]`` bool.
     Returns:
         ``(hit [..., N] bool, impact [..., N, 2], has_impact [..., N] bool)``.
     """
     batch, n = boxes.shape[:-2], boxes.shape[-2]
     boxes, displacement = boxes.reshape(-1, n, 5), displacement.reshape(-1, n, 2)
     reach, valid = reach.reshape(-1, n), valid.reshape(-1, n)
+    static = torch.zeros_like(valid) if static is None else static.reshape(-1, n)
     diagonal = torch.hypot(boxes[..., BOX_LENGTH], boxes[..., BOX_WIDTH])
     x, y = boxes[..., BOX_X], boxes[..., BOX_Y]
     dx, dy = x.unsqueeze(-2) - x.unsqueeze(-1), y.unsqueeze(-2) - y.unsqueeze(-1)  # [B, i, j] (x, y apart: faster)
     radius = (diagonal.unsqueeze(-1) + diagonal.unsqueeze(-2)) / 2 + reach.unsqueeze(-1)
     near = (dx * dx + dy * dy <= radius * radius) & (radius >= 0)  # |gap| <= radius, without the root
     upper = torch.ones(n, n, dtype=torch.bool, device=boxes.device).triu(1)
-    w, i, j = (near & upper & valid.unsqueeze(-1) & valid.unsqueeze(-2)).nonzero(as_tuple=True)
+    pair = near & upper & valid.unsqueeze(-1) & valid.unsqueeze(-2) & ~(static.unsqueeze(-1) & static.unsqueeze(-2))
+    w, i, j = pair.nonzero(as_tuple=True)
     # Only the pairs close enough to collide (few): [P, ...]
     intersecting, will, translation = _sat_pairs(boxes[w, i], boxes[w, j], displacement[w, i] - displacement[w, j])
 
@@ -184,10 +189,11 @@ def sat_collisions(
     flat.scatter_reduce_(0, w * n + i, order, reduce="amax")
     flat.scatter_reduce_(0, w * n + j, order, reduce="amax")
     impact = torch.zeros(boxes.shape[0], n, 2, dtype=boxes.dtype, device=boxes.device)
-    for vehicle, sign in ((i, 0.5), (j, -0.5)):
-        mine = will & (flat[w * n + vehicle] == order)
-        impact[w[mine], vehicle[mine]] = sign * translation[mine]
-    has_impact = last >= 0
+    for vehicle, partner, sign in ((i, j, 1.0), (j, i, -1.0)):
+        share = torch.where(static[w, partner], 1.0, 0.5).to(translation.dtype)[:, None]
+        mine = will & (flat[w * n + vehicle] == order) & ~static[w, vehicle]
+        impact[w[mine], vehicle[mine]] = (sign * share * translation)[mine]
+    has_impact = (last >= 0) & ~static
     return hit.reshape(batch + (n,)), impact.reshape(batch + (n, 2)), has_impact.reshape(batch + (n,))
 
 

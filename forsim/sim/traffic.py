@@ -27,7 +27,11 @@ Where this departs from highway-env, and why:
   the same frame as another one further down the list changes into that lane close behind it.
 - Neighbours (``Road.neighbour_vehicles``) with equal longitudinal coordinates: highway-env keeps the last
   of equals as the front vehicle, here the first.
-- Routes (``vehicle.route``) are not modelled: on the straight roads covered no vehicle has one.
+- Routes (``vehicle.route``) are not modelled: on the roads covered (the highway, the merge) no vehicle has one.
+- The road's static obstacles (``road.objects``, :func:`with_obstacles`) take part as highway-env's: front
+  vehicles in ``neighbour_vehicles`` (speed 0), whose own IDM acceleration is 0 (``acceleration`` returns 0 for an
+  ego that is not a ``Vehicle``), and collision partners checked after every vehicle pair (the vehicle takes the
+  whole impact, ``handle_collisions``' ``isinstance(other, Obstacle)``).
 - highway-env's IDM reads the deciding vehicle's constants for every vehicle it reasons about (MOBIL's
   accelerations of the followers use the *decider's* exponent and gains with the follower's speed and
   target); :func:`idm_acceleration` takes them the same way.
@@ -45,7 +49,7 @@ from tensordict import tensorclass
 from forsim.scene import wrap_to_pi
 from forsim.sim.bicycle import HALF_LENGTH, MAX_STEERING_ANGLE, VEHICLE_LENGTH, VEHICLE_WIDTH, bicycle_step
 from forsim.sim.collision import sat_collisions
-from forsim.sim.road import Road, after_end, closest_lane, lane_frame, on_lane, reachable, take_lanes
+from forsim.sim.road import OBSTACLE_SIZE, Road, after_end, closest_lane, lane_frame, on_lane, reachable, take_lanes
 
 # IDMVehicle: longitudinal (IDM)
 ACC_MAX = 6.0  # [m/s^2] IDMVehicle.ACC_MAX, the command's hard limit
@@ -134,9 +138,11 @@ class View:
     """Every vehicle of every world as one row, so that one gather reads a vehicle: ``rows [E (N + 1), K]``
     (speed [m/s], yaw [rad], v0 = the target speed clipped to ``[0, speed limit of its lane]`` [m/s], lane, then
     the :data:`DRIVER_FIELDS`) and ``lon [E (N + 1), La]``. Vehicle ``n`` of world ``e`` is row
-    ``e (N + 1) + n``; row ``e (N + 1) + N``, all zeros, is world ``e``'s "no vehicle" (slot -1)."""
+    ``e (N + 1) + n``; row ``e (N + 1) + N``, all zeros, is world ``e``'s "no vehicle" (slot -1). ``vehicle
+    [E (N + 1)]``: the row is a vehicle (slots ``n < vehicles``; not an obstacle of :func:`with_obstacles`, not
+    "no vehicle")."""
 
-    def __init__(self, traffic: Traffic, road: Road, lon: torch.Tensor):
+    def __init__(self, traffic: Traffic, road: Road, lon: torch.Tensor, vehicles: int | None = None):
         E, N, La = lon.shape
         limit = take_lanes(road.speed_limit, traffic.lane)
         v0 = torch.minimum(traffic.target_speed.clamp(min=0.0), limit)
@@ -145,6 +151,7 @@ class View:
         own = torch.stack(columns, -1)
         self.rows = torch.cat((own, own.new_zeros(E, 1, own.shape[-1])), 1).reshape(E * (N + 1), -1)
         self.lon = torch.cat((lon, lon.new_zeros(E, 1, La)), 1).reshape(E * (N + 1), La)
+        self.vehicle = (torch.arange(N + 1, device=lon.device) < (N if vehicles is None else vehicles)).repeat(E)
         self.E, self.N = E, N
 
     def row(self, slot: torch.Tensor, world: torch.Tensor) -> torch.Tensor:
@@ -180,7 +187,8 @@ def idm_acceleration(view: View, decider: torch.Tensor, ego: torch.Tensor, front
         a   = a_max (1 - (max(v, 0) / |not_zero(v0)|)^delta)
         with a front vehicle:  d  = its lon - the ego's lon, both on the ego's lane        [m]
                                a -= a_max (s*(ego, front) / not_zero(d))^2   (:func:`desired_gap`)
-        0 where there is no ego vehicle (highway-env's ``if not ego_vehicle: return 0``).
+        0 where there is no ego vehicle, or it is an obstacle (highway-env's ``if not ego_vehicle or not
+        isinstance(ego_vehicle, Vehicle): return 0``).
 
     Args:
         decider, ego, front: ``[Q]`` rows; has_ego, has_front: ``[Q]`` bool.
@@ -195,7 +203,7 @@ def idm_acceleration(view: View, decider: torch.Tensor, ego: torch.Tensor, front
     d = view.lon_on(front, ego_lane) - view.lon_on(ego, ego_lane)
     gap = desired_gap(speed, yaw, other[:, _SPEED], other[:, _YAW], params)
     acc = torch.where(has_front, acc - a_max * torch.pow(gap / not_zero(d), 2), acc)
-    return torch.where(has_ego, acc, torch.zeros_like(acc))
+    return torch.where(has_ego & view.vehicle.index_select(0, ego), acc, torch.zeros_like(acc))
 
 
 # --- 2. neighbours ----------------------------------------------------------------------------------------
@@ -292,13 +300,14 @@ def steering_control(traffic: Traffic, road: Road, lon: torch.Tensor, lat: torch
         steering               = atan(2 tan(asin(clip(LENGTH / 2 / not_zero(v) rate, -1, 1)))), clipped to
                                  +-MAX_STEERING_ANGLE
 
-    (a straight lane's heading is the same at the pursuit point ``lon + v TAU_PURSUIT``). ``lateral_offset``
+    with the lane heading at the pursuit point ``lon + v TAU_PURSUIT`` (``heading_at``). ``lateral_offset``
     ``[E, N]`` [m] aims that far to the lane's ``lat > 0`` side (the driving logs' lane wander).
     """
     target_lat = lat.gather(2, traffic.target_lane[..., None])[..., 0]
     if lateral_offset is not None:
         target_lat = target_lat - lateral_offset
-    heading = take_lanes(road.heading, traffic.target_lane)
+    target_lon = lon.gather(2, traffic.target_lane[..., None])[..., 0]
+    heading = road.heading_at(traffic.target_lane, target_lon + traffic.speed * TAU_PURSUIT)
     speed = not_zero(traffic.speed)
     command = -KP_LATERAL * target_lat
     heading_ref = heading + torch.asin((command / speed).clamp(-1, 1)).clamp(-math.pi / 4, math.pi / 4)
@@ -308,6 +317,27 @@ def steering_control(traffic: Traffic, road: Road, lon: torch.Tensor, lat: torch
 
 
 # --- 5. one frame: decide, then advance ---------------------------------------------------------------------
+
+
+def with_obstacles(traffic: Traffic, road: Road) -> Traffic:
+    """``[E, N + O]``: the vehicles, then the road's ``O`` obstacles as vehicles that never move (speed 0,
+    heading 0, alive where ``obstacle_valid``, on ``obstacle_lane``): highway-env's ``road.vehicles +
+    road.objects`` of ``Road.neighbour_vehicles``. ``traffic`` itself where the road has none."""
+    O = road.obstacle_xy.shape[1]
+    if O == 0:
+        return traffic
+    E = traffic.batch_size[0]
+    zeros = traffic.x.new_zeros(E, O)
+    lane = road.obstacle_lane.to(traffic.lane.dtype)
+    obstacles = Traffic(
+        x=road.obstacle_xy[..., 0].to(zeros.dtype), y=road.obstacle_xy[..., 1].to(zeros.dtype), yaw=zeros,
+        speed=zeros, acc=zeros, steer=zeros, lane=lane, target_lane=lane, target_speed=zeros,
+        timer=traffic.timer.new_zeros(E, O), crashed=torch.zeros_like(road.obstacle_valid),
+        alive=road.obstacle_valid.clone(), impact=traffic.impact.new_zeros(E, O, 2),
+        has_impact=torch.zeros_like(road.obstacle_valid),
+        **{k: torch.full_like(zeros, DEFAULT_DRIVER[k]) for k in DRIVER_FIELDS}, batch_size=[E, O],
+        device=traffic.device)
+    return torch.cat((traffic, obstacles), 1)
 
 
 def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
@@ -321,9 +351,13 @@ def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
         ``[E, N]`` (meaningful where ``acting``).
     """
     E, N = traffic.batch_size
+    own = traffic
+    traffic = with_obstacles(traffic, road)  # [E, N + O]: the obstacles are neighbours, never deciders
+    if traffic is not own:
+        acting = torch.cat((acting, torch.zeros_like(traffic.alive[:, N:])), 1)
     lon, lat = lane_frame(road, traffic.xy)
     table = neighbour_table(traffic, lon, on_lane(road, lon, lat, NEIGHBOUR_MARGIN))
-    view = View(traffic, road, lon)
+    view = View(traffic, road, lon, vehicles=N)
     lane, target = traffic.lane, traffic.target_lane.clone()
     # a. follow_road
     successor = take_lanes(road.successor, target)
@@ -346,7 +380,8 @@ def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
         close = reach[world, vehicle, candidate]
         change = close & mobil(view, table, world, vehicle, lane[world, vehicle], candidate)
         target[world[change], vehicle[change]] = candidate[change]
-    traffic = traffic.clone(recurse=False)
+    traffic = own.clone(recurse=False)
+    lane, target, timer, lon, lat = lane[:, :N], target[:, :N], timer[:, :N], lon[:, :N], lat[:, :N]
     traffic.target_lane, traffic.timer = target, timer
     # c. steering, d. acceleration
     steer = steering_control(traffic, road, lon, lat, lateral_offset)
@@ -354,9 +389,9 @@ def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
     vehicle = torch.arange(N, device=lon.device).repeat(E)
     me = view.row(vehicle, world)
     yes = torch.ones_like(vehicle, dtype=torch.bool)
-    front = table[0].gather(2, lane[..., None]).reshape(-1)
+    front = table[0][:, :N].gather(2, lane[..., None]).reshape(-1)
     acc = idm_acceleration(view, me, me, view.row(front, world), yes, front >= 0)
-    target_front = table[0].gather(2, target[..., None]).reshape(-1)
+    target_front = table[0][:, :N].gather(2, target[..., None]).reshape(-1)
     target_acc = idm_acceleration(view, me, me, view.row(target_front, world), yes, target_front >= 0)
     acc = torch.where((lane != target).reshape(-1), torch.minimum(acc, target_acc), acc).reshape(E, N)
     return traffic, acc.clamp(-ACC_MAX, ACC_MAX), steer
@@ -382,7 +417,8 @@ def advance(traffic: Traffic, road: Road, acc: torch.Tensor, steer: torch.Tensor
 
     The bicycle (:func:`forsim.sim.bicycle.bicycle_step`, with highway-env's crashed override and speed caps),
     a pending impact displacement (the vehicle is then crashed), the lane-change timer (``+dt``), the current
-    lane (closest with heading), then :func:`forsim.sim.collision.sat_collisions` on the new boxes.
+    lane (closest with heading), then :func:`forsim.sim.collision.sat_collisions` on the new boxes, the road's
+    obstacles (``OBSTACLE_SIZE`` squares that never move) after the vehicles.
     """
     alive = traffic.alive
     x, y, yaw, speed, acc, steer = bicycle_step(traffic.x, traffic.y, traffic.yaw, traffic.speed, acc, steer, dt,
@@ -400,7 +436,16 @@ def advance(traffic: Traffic, road: Road, acc: torch.Tensor, steer: torch.Tensor
     boxes = torch.stack((out.x, out.y, out.yaw, torch.full_like(out.x, VEHICLE_LENGTH),
                          torch.full_like(out.x, VEHICLE_WIDTH)), -1)
     velocity = out.speed[..., None] * torch.stack((torch.cos(out.yaw), torch.sin(out.yaw)), -1)
-    hit, impact, has_impact = sat_collisions(boxes, velocity * dt, out.speed * dt, alive)
-    out.crashed = out.crashed | hit
-    out.impact, out.has_impact = impact, has_impact
+    reach, valid, static = out.speed * dt, alive, None
+    E, N = alive.shape
+    O = road.obstacle_xy.shape[1]
+    if O:
+        obstacle = torch.cat((road.obstacle_xy.to(boxes.dtype), boxes.new_zeros(E, O, 1),
+                              boxes.new_full((E, O, 2), OBSTACLE_SIZE)), -1)
+        boxes, velocity = torch.cat((boxes, obstacle), 1), torch.cat((velocity, velocity.new_zeros(E, O, 2)), 1)
+        reach, valid = torch.cat((reach, reach.new_zeros(E, O)), 1), torch.cat((alive, road.obstacle_valid), 1)
+        static = (torch.arange(N + O, device=alive.device) >= N).expand(E, -1)
+    hit, impact, has_impact = sat_collisions(boxes, velocity * dt, reach, valid, static)
+    out.crashed = out.crashed | hit[:, :N]
+    out.impact, out.has_impact = impact[:, :N], has_impact[:, :N]
     return out
