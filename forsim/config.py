@@ -53,7 +53,7 @@ def _ablations_resolver(*tables: str) -> str:
 
 def _world_resolver(scenario: str) -> str:
     """``world=auto``'s world for ``env.name == scenario``: ``torch`` where the batched world models it."""
-    from forsim.envs.torch_world import COVERED
+    from forsim.envs.coverage import COVERED
 
     return "torch" if str(scenario) in COVERED else "highway_env"
 
@@ -196,7 +196,8 @@ def _frea_problems(get) -> list[str]:
 
 def _torch_world_problems(get) -> list[str]:
     """``world=torch``: a scenario it models, a positive batch, a known dtype."""
-    from forsim.envs.torch_world import COVERED, DTYPES
+    from forsim.envs.coverage import COVERED
+    from forsim.envs.coverage import DTYPE_NAMES as DTYPES
 
     problems = []
     scenario = get("env.name")

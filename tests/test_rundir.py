@@ -68,16 +68,13 @@ def test_the_same_config_is_reported_complete(finished_il, cache_dir, tmp_path):
     assert not list((cwd / "run").glob(".hydra-pending-*"))
 
 
-def test_an_unfinished_folder_refuses_another_config(tmp_path, cache_dir):
-    run = tmp_path / "run"
-    res = cli("algo=rift", "budget=tiny", "env.duration=0.5", f"cache_dir={cache_dir}", "hydra.run.dir=run",
-              cwd=tmp_path)
-    assert res.returncode == 0, res.stderr[-3000:]
-    (run / "metrics.csv").unlink()  # unfinished: rift's checkpoint and scalars, no metrics
+def test_an_unfinished_folder_refuses_another_config(finished_il, cache_dir, tmp_path):
+    cwd = copy_of(finished_il, tmp_path)
+    run = cwd / "run"
+    (run / "metrics.csv").unlink()  # unfinished: its config, log and evaluation files, no metrics
     before = snapshot(run)
-    res = cli("algo=il", "budget=tiny", "env.duration=0.5", f"cache_dir={cache_dir}", "hydra.run.dir=run",
-              cwd=tmp_path)
-    assert res.returncode == 1 and "algo.name: 'rift' (recorded) != 'il'" in res.stdout + res.stderr
+    res = cli("algo=rift", "budget=tiny", f"cache_dir={cache_dir}", "hydra.run.dir=run", cwd=cwd)
+    assert res.returncode == 1 and "algo.name: 'il' (recorded) != 'rift'" in res.stdout + res.stderr
     assert snapshot(run) == before
 
 

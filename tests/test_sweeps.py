@@ -67,30 +67,30 @@ def test_sweep_composes(sweep, presets, tmp_path):
 
 @pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
 def test_two_job_tiny_sweep_runs_and_rerun_skips_finished(launcher, tmp_path, cache_dir):
+    """Two jobs of a sweep run side by side and a rerun skips them; under joblib a third job (seed=-1) fails its
+    config check without stopping the others, and the sweep exits non-zero, each time."""
+    seeds = "-1,0,1" if launcher == "joblib" else "0,1"
     args = ["-m", "sweep=main", "budget=tiny", f"cache_dir={cache_dir}", "hydra.sweep.dir=sweep", "experiment=il",
-            "seed=0,1", f"hydra/launcher={launcher}"]
+            f"seed={seeds}", f"hydra/launcher={launcher}"]
     if launcher == "submitit_local":
         args.append("hydra.launcher.timeout_min=10")
+    failing = launcher == "joblib"
     res = cli(*args, cwd=tmp_path)
-    assert res.returncode == 0, res.stderr[-3000:]
-    runs = sorted(p for p in (tmp_path / "sweep").iterdir() if p.is_dir() and not p.name.startswith("."))
+    if failing:
+        assert res.returncode == 1 and "1 job(s) failed" in res.stderr, res.stderr[-3000:]
+        assert (tmp_path / "sweep" / "budget=tiny,experiment=il,seed=-1" / "FAILED").exists()
+    else:
+        assert res.returncode == 0, res.stderr[-3000:]
+    runs = sorted(p for p in (tmp_path / "sweep").iterdir() if p.is_dir() and not p.name.startswith(".")
+                  and not p.name.endswith("seed=-1"))
     assert [p.name for p in runs] == ["budget=tiny,experiment=il,seed=0", "budget=tiny,experiment=il,seed=1"]
     for run in runs:
         assert (run / "metrics.csv").exists() and (run / ".hydra" / "config.yaml").exists()
-    if launcher == "joblib":
+    if failing:
         again = cli(*args, cwd=tmp_path)
-        assert again.returncode == 0
+        assert again.returncode == 1
         logs = "".join((run / "run.log").read_text() for run in runs)
         assert logs.count("already complete") == 2
-
-
-def test_failing_job_does_not_stop_the_others(tmp_path, cache_dir):
-    # seed=-1 fails its job's config check; seed=0 must still finish, and the sweep exits non-zero.
-    res = cli("-m", "sweep=main", "budget=tiny", f"cache_dir={cache_dir}", "hydra.sweep.dir=sweep", "experiment=il",
-              "seed=-1,0", "hydra.launcher.n_jobs=1", cwd=tmp_path)
-    assert res.returncode == 1 and "1 job(s) failed" in res.stderr, res.stderr[-3000:]
-    assert (tmp_path / "sweep" / "budget=tiny,experiment=il,seed=-1" / "FAILED").exists()
-    assert (tmp_path / "sweep" / "budget=tiny,experiment=il,seed=0" / "metrics.csv").exists()
 
 
 def test_every_sweep_file_is_tested():

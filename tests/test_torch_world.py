@@ -420,15 +420,16 @@ def test_torchrl_collector_collects_from_every_world_at_once():
     assert batch["agents", "mask"].any()
 
 
-@pytest.mark.parametrize("demos", ["matched", "human"])
-def test_driving_logs_built_on_the_batched_world_are_highway_envs(demos: str):
+@pytest.mark.parametrize(("env", "demos"), [("highway", "matched"), ("highway", "human"), ("merge", "human")])
+def test_driving_logs_built_on_the_batched_world_are_highway_envs(env: str, demos: str):
     """The driving logs on world=torch: 3 episodes played 2 at a time give build_demos' logs (float64 world), for the
-    world's own drivers and for demos=human's drawn roads (2-5 lanes, 10-40 vehicles) and drivers (parameters,
-    reaction times, lane wander); the logs' cache key names the world that built them."""
+    world's own drivers and for demos=human's drawn roads (highway: 2-5 lanes, 10-40 vehicles; merge: 1 or 3 lanes,
+    the ramp after 80-220 m) and drivers (parameters, reaction times, lane wander); the logs' cache key names the
+    world that built them."""
     from forsim.config import to_plain
     from forsim.demos import batched_episode_logs, batched_logs, build_demos, demos_key, join_episodes
 
-    cfg = compose_cfg(f"demos={demos}", "world=highway_env")
+    cfg = compose_cfg(f"env={env}", f"demos={demos}", "world=highway_env")
     domain = to_plain(cfg.demos)
     seeds, horizon = [5, 6, 7], int(cfg.model.horizon)
     expected = build_demos(cfg.env, seeds, 4.0, horizon, progress=False, domain=domain)
@@ -442,7 +443,7 @@ def test_driving_logs_built_on_the_batched_world_are_highway_envs(demos: str):
         assert torch.allclose(getattr(got["scene"], name), getattr(expected["scene"], name), atol=1e-4), name
     for name in ("agent_valid", "role", "agent_id", "lane_valid", "agent_route"):
         assert torch.equal(getattr(got["scene"], name), getattr(expected["scene"], name)), name
-    torch_cfg = compose_cfg(f"demos={demos}", "world=torch")
+    torch_cfg = compose_cfg(f"env={env}", f"demos={demos}", "world=torch")
     assert batched_logs(torch_cfg) and demos_key(torch_cfg)["world"] == {"name": "torch", "dtype": "float32"}
     assert "world" not in demos_key(cfg)
 

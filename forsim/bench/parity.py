@@ -29,6 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     p.add_argument("--seed", type=int, default=100000, help="first episode seed")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--env", default="highway", choices=("highway", "merge"), help="the scenario (one the batched "
+                   "world covers)")
 
 
 def _highway_env_episode(world, seed: int, frames: int) -> tuple[np.ndarray, float, int, int]:
@@ -85,7 +87,7 @@ def run(args: argparse.Namespace) -> None:
     from forsim.envs.world import World
 
     set_threads(args.threads)
-    cfg = compose([])
+    cfg = compose([f"env={args.env}"])
     frames = round(args.duration / float(cfg.env.dt))
     seeds = list(range(args.seed, args.seed + args.episodes))
     world = World(cfg.env, duration=args.duration)
@@ -104,7 +106,7 @@ def run(args: argparse.Namespace) -> None:
         return np.concatenate([hw[i][0] for i in pick])
 
     own = [stats.wasserstein_distance(resample(), resample()) for _ in range(200)]
-    print(f"{args.episodes} episodes of {args.duration:g} s per world, torch world in {args.dtype}")
+    print(f"env={args.env}: {args.episodes} episodes of {args.duration:g} s per world, torch world in {args.dtype}")
     print(f"speed [m/s]: mean highway-env {hw_speed.mean():.3f}, torch {tr_speed.mean():.3f}; Wasserstein distance "
           f"{distance:.4f} m/s, highway-env against itself (bootstrap 95th percentile) "
           f"{np.quantile(own, 0.95):.4f} m/s")

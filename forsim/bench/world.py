@@ -34,6 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="small", help="model config choice of the closed-loop planner")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--env", default="highway", choices=("highway", "merge"), help="the scenario (one the batched "
+                   "world covers)")
     p.add_argument("--seed", type=int, default=0)
 
 
@@ -48,7 +50,7 @@ def run(args: argparse.Namespace) -> None:
     from forsim.envs.world import World
 
     set_threads(args.threads)
-    cfg = compose([f"model={args.model}"])
+    cfg = compose([f"model={args.model}", f"env={args.env}"])
     sizes = [int(s) for s in args.sizes.split(",")]
     frames = round(float(cfg.env.decision_period) / float(cfg.env.dt))
     world = World(cfg.env, seed=args.seed)
@@ -93,7 +95,7 @@ def run(args: argparse.Namespace) -> None:
             best[E] = min(best[E], torch_block(E))
     peak = (torch.cuda.max_memory_allocated() / 2**30) if str(args.device).startswith("cuda") else _peak_rss_gib()
     hw_rate = 1.0 / best["highway-env"]
-    print(f"world alone: highway-env highway, {len(world.vehicles)} vehicles, {frames} frames per decision step; "
+    print(f"world alone: highway-env {args.env}, {len(world.vehicles)} vehicles, {frames} frames per decision step; "
           f"device {args.device}, {args.threads} thread(s)")
     print(f"  {'world':<14} {'ms / decision step':>19} {'decision steps/s':>17}")
     print(f"  {'highway-env':<14} {1000 * best['highway-env']:>19.2f} {hw_rate:>17.1f}")
@@ -124,8 +126,8 @@ def _closed_loop(cfg, args) -> tuple[float, float]:
     policy = TrafficPolicy(Planner.from_cfg(cfg.model).eval(), cfg.model, mode="greedy")
     steps_per_episode = float(cfg.env.duration) / float(cfg.env.decision_period)
     single = make_env(cfg, seed=args.seed)
-    batched = make_batched_env(compose([f"model={args.model}", "world=torch", f"device={args.device}"]),
-                               batch=args.closed_loop, seed=args.seed)
+    overrides = [f"model={args.model}", f"env={args.env}", "world=torch", f"device={args.device}"]
+    batched = make_batched_env(compose(overrides), batch=args.closed_loop, seed=args.seed)
     rates = []
     for env, worlds in ((single, 1), (batched, args.closed_loop)):
         td = env.reset()

@@ -45,6 +45,7 @@ import torch
 from gymnasium.utils import seeding
 
 from forsim.config import to_plain
+from forsim.envs.coverage import COVERED, DTYPE_NAMES
 from forsim.envs.world import draw
 from forsim.scene import (
     MAX_BRANCHES,
@@ -72,9 +73,7 @@ from forsim.sim.road import (
 )
 from forsim.sim.traffic import DEFAULT_DRIVER, DELTA_RANGE, DRIVER_FIELDS, Traffic, advance, decide
 
-# The scenarios the batched world models (cfg.env.name); the others stay with highway-env.
-COVERED = ("highway", "merge")
-DTYPES = {"float32": torch.float32, "float64": torch.float64}  # world.dtype
+DTYPES = dict(zip(DTYPE_NAMES, (torch.float32, torch.float64), strict=True))  # world.dtype
 LANE_WIDTH = 4.0  # [m] StraightLane.DEFAULT_WIDTH
 SPEED_LIMIT = 30.0  # [m/s] HighwayEnv._create_road's speed_limit
 EGO_SPEED = 25.0  # [m/s] HighwayEnv._create_vehicles spawns the ego at this speed

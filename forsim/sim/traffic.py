@@ -22,9 +22,11 @@ same two steps are pure functions over a :class:`Traffic` state on a :class:`for
 Where this departs from highway-env, and why:
 
 - highway-env decides vehicle by vehicle, so the abort test of 1b sees the target lanes that vehicles
-  earlier in ``road.vehicles`` chose in the same frame; here every vehicle decides on the targets of the
-  frame's start (one batched pass). The two differ only when a vehicle aborts or starts a lane change in
-  the same frame as another one further down the list changes into that lane close behind it.
+  earlier in ``road.vehicles`` chose in the same frame. Here it sees, for those vehicles, the targets after
+  their ``follow_road`` of this frame (on a road of several sections, as the merge's, a vehicle reaching its
+  lane's end targets the next section's lane: it then counts as changing into it), and the frame's start for
+  the others (one batched pass). The two differ only when a vehicle aborts or starts a MOBIL lane change in the
+  same frame as another one further down the list changes into that lane close behind it.
 - Neighbours (``Road.neighbour_vehicles``) with equal longitudinal coordinates: highway-env keeps the last
   of equals as the front vehicle, here the first.
 - Routes (``vehicle.route``) are not modelled: on the roads covered (the highway, the merge) no vehicle has one.
@@ -363,12 +365,9 @@ def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
     successor = take_lanes(road.successor, target)
     target = torch.where(acting & after_end(road, lon).gather(2, target[..., None])[..., 0] & (successor >= 0),
                          successor, target)
-    # b. change_lane_policy
+    # b. change_lane_policy: MOBIL for the vehicles not changing lanes (their verdicts read no one's target), then
+    # the abort test of those changing, which reads the targets the vehicles before them chose in this frame
     changing = lane != target
-    same_road = take_lanes(road.edge, lane) == take_lanes(road.edge, target)
-    world, vehicle = (acting & changing & same_road).nonzero(as_tuple=True)
-    abort = _lane_change_blocked(traffic, view, lon, world, vehicle, target[world, vehicle])
-    target[world[abort], vehicle[abort]] = lane[world[abort], vehicle[abort]]
     due = acting & ~changing & (traffic.timer > LANE_CHANGE_DELAY)
     timer = torch.where(due, torch.zeros_like(traffic.timer), traffic.timer)
     due &= traffic.speed.abs() >= MIN_LANE_CHANGE_SPEED
@@ -380,6 +379,10 @@ def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
         close = reach[world, vehicle, candidate]
         change = close & mobil(view, table, world, vehicle, lane[world, vehicle], candidate)
         target[world[change], vehicle[change]] = candidate[change]
+    same_road = take_lanes(road.edge, lane) == take_lanes(road.edge, target)
+    world, vehicle = (acting & changing & same_road).nonzero(as_tuple=True)
+    abort = _aborted(traffic, view, lon, world, vehicle, target)
+    target[world[abort], vehicle[abort]] = lane[world[abort], vehicle[abort]]
     traffic = own.clone(recurse=False)
     lane, target, timer, lon, lat = lane[:, :N], target[:, :N], timer[:, :N], lon[:, :N], lat[:, :N]
     traffic.target_lane, traffic.timer = target, timer
@@ -397,19 +400,39 @@ def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
     return traffic, acc.clamp(-ACC_MAX, ACC_MAX), steer
 
 
-def _lane_change_blocked(traffic: Traffic, view: View, lon: torch.Tensor, world: torch.Tensor, vehicle: torch.Tensor,
-                         target: torch.Tensor) -> torch.Tensor:
-    """``[Q]`` change_lane_policy's abort test for ``Q`` vehicles changing lanes: another vehicle, not in the
-    vehicle's target lane but changing into it, is ahead within the desired gap, ``0 < d < desired_gap(self,
-    other)`` with ``d`` on the vehicle's lane."""
+def _aborted(traffic: Traffic, view: View, lon: torch.Tensor, world: torch.Tensor, vehicle: torch.Tensor,
+             target: torch.Tensor) -> torch.Tensor:
+    """``[Q]`` change_lane_policy's abort test for ``Q`` vehicles changing lanes (``vehicle``, ascending within each
+    world): another vehicle, not in the vehicle's target lane but changing into it, is ahead within the desired gap,
+    ``0 < d < desired_gap(self, other)`` with ``d`` on the vehicle's lane.
+
+    As highway-env's vehicle-by-vehicle loop, the test reads the targets of the vehicles before the vehicle in
+    ``road.vehicles`` after their act of this frame (``target [E, N]``: after ``follow_road`` and MOBIL; for those that
+    abort, their lane) and the frame's start for those after it. An abort thus depends on the aborts before it:
+    the test is repeated until no verdict changes (at most the chain of vehicles changing into one lane, in practice
+    one or two passes)."""
+    if not len(vehicle):
+        return torch.zeros_like(vehicle, dtype=torch.bool)
     lane = traffic.lane[world, vehicle]  # [Q]
     d = lon[world, :, lane] - lon[world, vehicle, lane][:, None]  # [Q, N]
     params = view.take(view.row(vehicle, world))
     speed, yaw = traffic.speed[world, vehicle], traffic.yaw[world, vehicle]
     gap = desired_gap(speed[:, None], yaw[:, None], traffic.speed[world], traffic.yaw[world], params[:, None])
-    into = (traffic.target_lane[world] == target[:, None]) & (traffic.lane[world] != target[:, None])
-    others = traffic.alive[world] & (torch.arange(lon.shape[1], device=lon.device) != vehicle[:, None])
-    return (into & others & (d > 0) & (d < gap)).any(-1)
+    slots = torch.arange(lon.shape[1], device=lon.device)
+    own_target = target[world, vehicle]
+    close = traffic.alive[world] & (slots != vehicle[:, None]) & (d > 0) & (d < gap) \
+        & (traffic.lane[world] != own_target[:, None])
+    before = slots < vehicle[:, None]
+    abort = torch.zeros_like(vehicle, dtype=torch.bool)
+    for _ in range(len(vehicle)):
+        now = target.clone()
+        now[world[abort], vehicle[abort]] = traffic.lane[world[abort], vehicle[abort]]
+        their_target = torch.where(before, now[world], traffic.target_lane[world])
+        verdict = (close & (their_target == own_target[:, None])).any(-1)
+        if torch.equal(verdict, abort):
+            break
+        abort = verdict
+    return abort
 
 
 def advance(traffic: Traffic, road: Road, acc: torch.Tensor, steer: torch.Tensor, dt: float) -> Traffic:
