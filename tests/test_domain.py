@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
@@ -225,11 +223,10 @@ def world_states(env_cfg, seed: int, duration: float) -> list[dict[int, np.ndarr
 
 
 def test_algo_idm_runs_end_to_end_and_its_cbvs_drive_as_the_world_does(tmp_path, cache_dir):
-    res = subprocess.run([sys.executable, "-m", "forsim.run", "algo=idm", "budget=tiny", "hydra.run.dir=run",
-                          "world=highway_env", f"cache_dir={cache_dir}"],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
+    from forsim.run import run as run_recipe
+
     run = tmp_path / "run"
+    run_recipe(compose(["algo=idm", "budget=tiny", "world=highway_env", f"cache_dir={cache_dir}"]), run)
     metrics = pd.read_csv(run / "metrics.csv")
     assert set(metric_keys()) <= set(metrics.columns) and metrics.loc[0, "algo"] == "idm"
     assert metrics[list(metric_keys())].notna().all(axis=None)

@@ -3,9 +3,6 @@ junction lanes against highway-env's own, the lane topology, and what the worlds
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 import torch
@@ -16,6 +13,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from forsim.envs.cbv import CBVSelector, path_conflict, path_criticality
 from forsim.envs.world import JunctionIDMVehicle, World
 from forsim.sim import boxes_intersect
+from tests.conftest import compose_cfg
 
 from .test_scene import _reference, env_cfg
 from .test_sim import _hw_polygon
@@ -180,10 +178,11 @@ def test_the_intersection_spawns_and_removes_vehicles_and_keeps_idm_constants_to
 
 @pytest.mark.parametrize("name", JUNCTIONS)
 def test_a_tiny_run_on_a_junction(name, tmp_path):
-    res = subprocess.run([sys.executable, "-m", "forsim.run", f"env={name}", "budget=tiny", "hydra.run.dir=run",
-                          f"cache_dir={tmp_path / 'cache'}"], cwd=tmp_path, capture_output=True, text=True,
-                         timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
+    """The whole recipe (logs, pre-training, fine-tuning, evaluation) on a junction, in this process: the command
+    line around it is the same for every env and tested in test_rundir."""
+    from forsim.run import run
+
+    run(compose_cfg(f"env={name}", "budget=tiny", f"cache_dir={tmp_path / 'cache'}"), tmp_path / "run")
     metrics = (tmp_path / "run" / "metrics.csv").read_text()
     assert f",{name}," in metrics
 

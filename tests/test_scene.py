@@ -121,10 +121,12 @@ def _reference(world: World, xy: np.ndarray, yaw: np.ndarray):
     net = world.road.network
     lanes = net.lanes_dict()
     keys, on, margin = [], [], []
-    for p, h in zip(xy, yaw, strict=True):
+    for n, (p, h) in enumerate(zip(xy, yaw, strict=True)):
         dist = {k: lane.distance_with_heading(p, h) for k, lane in lanes.items()}
-        order = sorted(dist, key=dist.get)
-        key = net.get_closest_lane_index(p, h)
+        order = sorted(dist, key=dist.get)  # stable, in graph order: [0] is get_closest_lane_index's argmin
+        key = order[0]
+        if n < 100:  # the same rule as highway-env's own call (which recomputes every distance: 2x the cost)
+            assert key == net.get_closest_lane_index(p, h)
         lane = lanes[key]
         s, d = lane.local_coordinates(p)
         keys.append(key)
