@@ -409,6 +409,7 @@ class TorchWorld:
         for name in LANE_FIELDS + OBSTACLE_FIELDS:
             field = getattr(self.road, name)
             field[envs] = torch.as_tensor(np.stack([r[name] for r in roads]), device=self.device).to(field.dtype)
+        self.road.curved = self.road.curved or any(bool(np.any(r["amplitude"] != 0)) for r in roads)
         t = self.traffic
         for name in ("x", "y", "yaw", "speed", "target_speed", "timer", "delta"):
             getattr(t, name)[envs] = stacked[name].to(getattr(t, name).dtype)

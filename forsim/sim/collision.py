@@ -166,14 +166,16 @@ def sat_collisions(
     batch, n = boxes.shape[:-2], boxes.shape[-2]
     boxes, displacement = boxes.reshape(-1, n, 5), displacement.reshape(-1, n, 2)
     reach, valid = reach.reshape(-1, n), valid.reshape(-1, n)
-    static = torch.zeros_like(valid) if static is None else static.reshape(-1, n)
+    static = None if static is None else static.reshape(-1, n)
     diagonal = torch.hypot(boxes[..., BOX_LENGTH], boxes[..., BOX_WIDTH])
     x, y = boxes[..., BOX_X], boxes[..., BOX_Y]
     dx, dy = x.unsqueeze(-2) - x.unsqueeze(-1), y.unsqueeze(-2) - y.unsqueeze(-1)  # [B, i, j] (x, y apart: faster)
     radius = (diagonal.unsqueeze(-1) + diagonal.unsqueeze(-2)) / 2 + reach.unsqueeze(-1)
     near = (dx * dx + dy * dy <= radius * radius) & (radius >= 0)  # |gap| <= radius, without the root
     upper = torch.ones(n, n, dtype=torch.bool, device=boxes.device).triu(1)
-    pair = near & upper & valid.unsqueeze(-1) & valid.unsqueeze(-2) & ~(static.unsqueeze(-1) & static.unsqueeze(-2))
+    pair = near & upper & valid.unsqueeze(-1) & valid.unsqueeze(-2)
+    if static is not None:
+        pair &= ~(static.unsqueeze(-1) & static.unsqueeze(-2))
     w, i, j = pair.nonzero(as_tuple=True)
     # Only the pairs close enough to collide (few): [P, ...]
     intersecting, will, translation = _sat_pairs(boxes[w, i], boxes[w, j], displacement[w, i] - displacement[w, j])
@@ -190,10 +192,13 @@ def sat_collisions(
     flat.scatter_reduce_(0, w * n + j, order, reduce="amax")
     impact = torch.zeros(boxes.shape[0], n, 2, dtype=boxes.dtype, device=boxes.device)
     for vehicle, partner, sign in ((i, j, 1.0), (j, i, -1.0)):
-        share = torch.where(static[w, partner], 1.0, 0.5).to(translation.dtype)[:, None]
-        mine = will & (flat[w * n + vehicle] == order) & ~static[w, vehicle]
+        mine = will & (flat[w * n + vehicle] == order)
+        share = translation.new_full((len(vehicle), 1), 0.5)
+        if static is not None:
+            share = torch.where(static[w, partner, None], 1.0, share)
+            mine &= ~static[w, vehicle]
         impact[w[mine], vehicle[mine]] = (sign * share * translation)[mine]
-    has_impact = (last >= 0) & ~static
+    has_impact = (last >= 0) if static is None else (last >= 0) & ~static
     return hit.reshape(batch + (n,)), impact.reshape(batch + (n, 2)), has_impact.reshape(batch + (n,))
 
 

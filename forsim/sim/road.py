@@ -78,6 +78,7 @@ class Road:
     obstacle_xy: torch.Tensor
     obstacle_lane: torch.Tensor
     obstacle_valid: torch.Tensor
+    curved: bool = False  # some lane has an amplitude: else the sine terms are skipped (highway: a third faster)
 
     @property
     def heading(self) -> torch.Tensor:
@@ -88,7 +89,9 @@ class Road:
         """``[E, M, 2]`` world points at ``(lon, lat)`` [m] on lanes ``lane [E, M]`` (``lane.position``)."""
         start, direction = take_lanes(self.start, lane), take_lanes(self.direction, lane)
         normal = torch.stack((-direction[..., 1], direction[..., 0]), -1)
-        side = torch.as_tensor(lat, dtype=lon.dtype) + self.offset(lane, lon)
+        side = torch.as_tensor(lat, dtype=lon.dtype)
+        if self.curved:
+            side = side + self.offset(lane, lon)
         return start + lon[..., None] * direction + side[..., None] * normal
 
     def offset(self, lane: torch.Tensor, lon: torch.Tensor) -> torch.Tensor:
@@ -99,6 +102,8 @@ class Road:
 
     def heading_at(self, lane: torch.Tensor, lon: torch.Tensor) -> torch.Tensor:
         """``[E, M]`` ``lane.heading_at(lon)`` [rad] on lanes ``lane [E, M]`` at ``lon [E, M]`` [m]."""
+        if not self.curved:
+            return take_lanes(self.heading, lane)
         slope = take_lanes(self.amplitude, lane) * take_lanes(self.pulsation, lane) \
             * torch.cos(take_lanes(self.pulsation, lane) * lon + take_lanes(self.phase, lane))
         return take_lanes(self.heading, lane) + torch.atan(slope)
@@ -125,12 +130,15 @@ def lane_frame(road: Road, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     ux, uy = road.direction[:, None, :, 0], road.direction[:, None, :, 1]
     lon = dx * ux + dy * uy
     lat = -dx * uy + dy * ux
-    lat = lat - road.amplitude[:, None] * torch.sin(road.pulsation[:, None] * lon + road.phase[:, None])
+    if road.curved:
+        lat = lat - road.amplitude[:, None] * torch.sin(road.pulsation[:, None] * lon + road.phase[:, None])
     return lon, lat
 
 
 def lane_headings(road: Road, lon: torch.Tensor) -> torch.Tensor:
     """``[E, M, La]`` every lane's ``heading_at(lon)`` [rad] at ``lon [E, M, La]`` (:func:`lane_frame`)."""
+    if not road.curved:
+        return road.heading[:, None].expand_as(lon)
     slope = road.amplitude[:, None] * road.pulsation[:, None] \
         * torch.cos(road.pulsation[:, None] * lon + road.phase[:, None])
     return road.heading[:, None] + torch.atan(slope)
@@ -303,8 +311,8 @@ def road_from_arrays(arrays: list[dict[str, np.ndarray]], dtype: torch.dtype = t
         kind = {"b": torch.bool, "i": torch.int64}.get(value.dtype.kind, dtype)
         return torch.as_tensor(value, device=device).to(kind)
 
-    return Road(**{name: field(name) for name in LANE_FIELDS + OBSTACLE_FIELDS}, batch_size=[len(arrays)],
-                device=device)
+    return Road(**{name: field(name) for name in LANE_FIELDS + OBSTACLE_FIELDS},
+                curved=any(bool(np.any(a["amplitude"] != 0)) for a in arrays), batch_size=[len(arrays)], device=device)
 
 
 def from_network(network, lanes: int | None = None, dtype: torch.dtype = torch.float64,
