@@ -257,6 +257,23 @@ def test_whole_merge_episodes_from_the_same_seed():
     assert merger[1].crashed and not worlds[1].av.crashed
 
 
+def test_every_drawn_merge_road_fits_the_worlds_tables():
+    """demos=human draws each merge's lanes and ramp position: 200 episodes' roads (a sine lane's length may round
+    just past 80 m, one table point more) reset into one world's lane slots and tables, the obstacle at the end of
+    each acceleration lane."""
+    from forsim.config import to_plain
+
+    cfg = compose_cfg("env=merge", "demos=human")
+    tw = TorchWorld(cfg.env, batch=50, domain=to_plain(cfg.demos), duration=1.0)
+    lanes = set()
+    for start in range(0, 200, 50):
+        tw.reset(range(start, start + 50))
+        lanes |= set(tw.road.valid.sum(1).tolist())
+        end = tw.road.position(tw.road.obstacle_lane, tw.road.length.gather(1, tw.road.obstacle_lane))
+        assert torch.allclose(end.float(), tw.road.obstacle_xy.float(), atol=1e-3)
+    assert lanes == {6, 12}  # 1 and 3 highway lanes: 3 sections of each, the acceleration lane, the ramp's two
+
+
 def test_merge_scene_export_is_world_scene_on_the_same_state():
     """The merge's Scene from either world: the sine ramp resampled by arc length, the 8 nearest of its 9 lanes."""
     cfg = compose_cfg("env=merge", "world=highway_env")

@@ -358,7 +358,10 @@ class TorchWorld:
             if key in largest:
                 largest[key] = int(largest[key])
         biggest = road_arrays(self.scenario, largest)
-        self.lane_slots, self.table_points = int(biggest["valid"].sum()), biggest["arc_s"].shape[1]
+        # One table point more than the largest road's: a lane's length from its drawn end points may round just
+        # past a whole number of CURVED_SAMPLE_STEPs (80.00000000000001 m), which takes one point more.
+        self.lane_slots, self.table_points = int(biggest["valid"].sum()), biggest["arc_s"].shape[1] + 1
+        biggest = road_arrays(self.scenario, largest, self.lane_slots, self.table_points)
         self.capacity = int(largest.get("vehicles_count", 0)) + EXTRA_VEHICLES[self.scenario]
         E, N = self.E, self.capacity
         zeros = torch.zeros(E, N, dtype=dtype, device=self.device)
