@@ -104,23 +104,42 @@ def test_mobil_decides_as_highway_env_on_1000_random_states():
     assert torch.equal(got, expected), f"{int((got != expected).sum())} of {n} verdicts differ"
 
 
-@pytest.mark.parametrize("drive_into_av", [False, True])
-def test_whole_highway_env_episodes_from_the_same_seed(drive_into_av: bool):
-    """(c) Reset from a highway-env seed gives highway-env's initial state (spawning, IDM exponents, timers, target
-    speeds), and every vehicle's trajectory stays within 1e-3 m of highway-env's for 11 s; with a CBV driven into the
-    AV, through the crash (the impact displacement, the crashed vehicles braking to a stop)."""
-    cfg = compose_cfg()
-    seeds = [1, 2]
+def _same_start(cfg, seeds: list[int]) -> tuple[TorchWorld, list[World]]:
+    """A float64 torch world and highway-env's worlds reset from ``seeds``, with their initial states checked equal:
+    positions, lanes, the vehicle count, IDM exponents, MOBIL timers and target speeds."""
     tw = TorchWorld(cfg.env, batch=len(seeds), dtype=F64)
     tw.reset(seeds)
     worlds = [World(cfg.env, seed=s) for s in seeds]
     for e, world in enumerate(worlds):
         ids, xy = _positions(world)
         assert np.abs(_torch_positions(tw, e, ids) - xy).max() < 1e-9
+        keys = world._map.keys
+        assert tw.traffic.lane[e, ids].tolist() == [keys.index(tuple(v.lane_index)) for v in world.vehicles]
+        assert int(tw.traffic.alive[e].sum()) == len(ids)
         for v, n in zip(world.vehicles, ids, strict=True):
             assert tw.traffic.delta[e, n].item() == v.DELTA
             assert tw.traffic.timer[e, n].item() == pytest.approx(v.timer, abs=1e-12)
             assert tw.traffic.target_speed[e, n].item() == pytest.approx(v.target_speed, abs=1e-12)
+    return tw, worlds
+
+
+def _frame_errors(tw: TorchWorld, worlds: list[World]) -> list[float]:
+    """Each world's largest position difference [m] now; the crash flags must be equal."""
+    errors = []
+    for e, world in enumerate(worlds):
+        ids, xy = _positions(world)
+        errors.append(np.abs(_torch_positions(tw, e, ids) - xy).max())
+        assert tw.traffic.crashed[e, ids].tolist() == [v.crashed for v in world.vehicles]
+    return errors
+
+
+@pytest.mark.parametrize("drive_into_av", [False, True])
+def test_whole_highway_env_episodes_from_the_same_seed(drive_into_av: bool):
+    """(c) Reset from a highway-env seed gives highway-env's initial state (spawning, IDM exponents, timers, target
+    speeds), and every vehicle's trajectory stays within 1e-3 m of highway-env's for 11 s; with a CBV driven into the
+    AV, through the crash (the impact displacement, the crashed vehicles braking to a stop)."""
+    seeds = [1, 2]
+    tw, worlds = _same_start(compose_cfg(), seeds)
     cbv = 1  # the first background vehicle
     errors = []
     for _ in range(110):
@@ -136,14 +155,19 @@ def test_whole_highway_env_episodes_from_the_same_seed(drive_into_av: bool):
                 acc[e, cbv], steer[e, cbv], override[e, cbv] = a, s, True
             world.step_frame(controls)
         tw.step_frame(acc, steer, override)
-        for e, world in enumerate(worlds):
-            ids, xy = _positions(world)
-            errors.append(np.abs(_torch_positions(tw, e, ids) - xy).max())
-            crashed = [v.crashed for v in world.vehicles]
-            assert tw.traffic.crashed[e, ids].tolist() == crashed
+        errors += _frame_errors(tw, worlds)
     assert max(errors) < 1e-3
     if drive_into_av:
         assert all(w.av.crashed for w in worlds)
+
+
+def _assert_same_scene(got, expected) -> None:
+    """Two Scenes of one state: the float fields within 1e-3, the rest equal."""
+    for name in ("agents", "lanes", "lane_s0", "lane_length", "lane_width", "lane_speed_limit", "time"):
+        assert torch.allclose(getattr(got, name), getattr(expected, name), atol=1e-3), name
+    for name in ("agent_valid", "role", "cbv_slot", "agent_id", "lane_point_valid", "lane_valid", "lane_left",
+                 "lane_right", "lane_successor", "lane_branches", "agent_route"):
+        assert torch.equal(getattr(got, name), getattr(expected, name)), name
 
 
 def test_scene_export_is_world_scene_on_the_same_state():
@@ -161,11 +185,7 @@ def test_scene_export_is_world_scene_on_the_same_state():
     cbv = torch.full((2, 2), -1)
     cbv[1, 1], cbv[1, 0] = int(ids[3]), int(ids[5])
     got = tw.scene(cbv)[1]
-    for name in ("agents", "lanes", "lane_s0", "lane_length", "lane_width", "lane_speed_limit", "time"):
-        assert torch.allclose(getattr(got, name), getattr(expected, name), atol=1e-3), name
-    for name in ("agent_valid", "role", "cbv_slot", "agent_id", "lane_point_valid", "lane_valid", "lane_left",
-                 "lane_right", "lane_successor", "lane_branches", "agent_route"):
-        assert torch.equal(getattr(got, name), getattr(expected, name)), name
+    _assert_same_scene(got, expected)
 
 
 def test_uncovered_scenarios_are_refused_naming_the_fix():
@@ -223,21 +243,8 @@ def test_whole_merge_episodes_from_the_same_seed():
     spawns, the merging vehicle; lanes, timers, target speeds), and every trajectory stays within 1e-3 m of
     highway-env's for 15 s: the merging vehicle along the sine ramp, then braking behind the obstacle (seed 1) or
     driven into it (seed 2: the impact, the crash)."""
-    cfg = compose_cfg("env=merge", "world=highway_env")
     seeds = [1, 2]
-    tw = TorchWorld(cfg.env, batch=len(seeds), dtype=F64)
-    tw.reset(seeds)
-    worlds = [World(cfg.env, seed=s) for s in seeds]
-    for e, world in enumerate(worlds):
-        ids, xy = _positions(world)
-        assert np.abs(_torch_positions(tw, e, ids) - xy).max() < 1e-9
-        keys = world._map.keys
-        assert tw.traffic.lane[e, ids].tolist() == [keys.index(tuple(v.lane_index)) for v in world.vehicles]
-        assert int(tw.traffic.alive[e].sum()) == len(ids)
-        for v, n in zip(world.vehicles, ids, strict=True):
-            assert tw.traffic.delta[e, n].item() == v.DELTA
-            assert tw.traffic.timer[e, n].item() == pytest.approx(v.timer, abs=1e-12)
-            assert tw.traffic.target_speed[e, n].item() == pytest.approx(v.target_speed, abs=1e-12)
+    tw, worlds = _same_start(compose_cfg("env=merge", "world=highway_env"), seeds)
     errors, ramp = [], set()
     for _ in range(150):
         acc = torch.zeros(len(seeds), tw.capacity, dtype=F64)
@@ -246,10 +253,7 @@ def test_whole_merge_episodes_from_the_same_seed():
             world.step_frame(_drive_merger_into_obstacle(world, e, acc, steer, override) if e == 1 else None)
             ramp.add((e, world.vehicles[-1].lane_index))
         tw.step_frame(acc, steer, override)
-        for e, world in enumerate(worlds):
-            ids, xy = _positions(world)
-            errors.append(np.abs(_torch_positions(tw, e, ids) - xy).max())
-            assert tw.traffic.crashed[e, ids].tolist() == [v.crashed for v in world.vehicles]
+        errors += _frame_errors(tw, worlds)
     assert max(errors) < 1e-3
     assert {(e, ("k", "b", 0)) for e in (0, 1)} <= ramp  # both mergers drove the sine lane
     merger = [w.vehicles[-1] for w in worlds]
@@ -288,11 +292,7 @@ def test_merge_scene_export_is_world_scene_on_the_same_state():
     import_highway_env(world, tw)
     cbv = torch.tensor([[int(ids[-1]), -1]])
     got = tw.scene(cbv)[0]
-    for name in ("agents", "lanes", "lane_s0", "lane_length", "lane_width", "lane_speed_limit", "time"):
-        assert torch.allclose(getattr(got, name), getattr(expected, name), atol=1e-3), name
-    for name in ("agent_valid", "role", "cbv_slot", "agent_id", "lane_point_valid", "lane_valid", "lane_left",
-                 "lane_right", "lane_successor", "lane_branches", "agent_route"):
-        assert torch.equal(getattr(got, name), getattr(expected, name)), name
+    _assert_same_scene(got, expected)
 
 
 def test_neighbour_table_is_highway_envs_neighbour_vehicles():

@@ -630,7 +630,7 @@ class TorchWorld:
 
 def import_vehicles(torch_world: TorchWorld, env: int, vehicles: Sequence, keys: Sequence[tuple],
                     ids: Sequence[int] | None = None) -> None:
-    """Copy highway-env vehicles (``IDMVehicle``s on a ``straight_road_network``) into world ``env`` of
+    """Copy highway-env vehicles (``IDMVehicle``s on a covered road) into world ``env`` of
     ``torch_world``: kinematics, lanes and targets (``keys``: the highway-env lane index of each lane slot),
     target speed, timer, crash state, pending impact and IDM/MOBIL constants; vehicle ``k`` goes to slot
     ``ids[k]`` (default ``k``), every other slot is emptied. For parity tests."""
