@@ -124,11 +124,12 @@ def summary_table(cfg: DictConfig, evaluation: dict, run_dir: Path) -> str:
 def run_in_folder(cfg: DictConfig, run_dir: Path) -> dict:
     """Hold ``run_dir`` (:func:`forsim.rundir.open_run`), skip it if complete, else :func:`run` it; a
     successful run removes an earlier attempt's ``FAILED``."""
-    from forsim.metrics import metric_keys
     from forsim.rows import IDENTITY, LATER_IDENTITY
     from forsim.rundir import is_complete, open_run
 
-    with open_run(run_dir):
+    with open_run(run_dir):  # a busy folder, or another config's, is refused before the heavy imports (12 s)
+        from forsim.metrics import metric_keys
+
         complete, why = is_complete(run_dir, metric_keys(), [k for k in IDENTITY if k not in LATER_IDENTITY])
         if complete:
             log.info("run folder %s is already complete (metrics.csv is there): nothing to do", run_dir)
