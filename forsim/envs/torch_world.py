@@ -200,12 +200,13 @@ def spawn_merge(seed: int, config: Mapping, capacity: int) -> dict[str, np.ndarr
     arrays: the AV, the vehicles placed within ``MERGE_TRIES`` draws each, then the merging vehicle on the ramp
     (their order in ``road.vehicles``). No ``randomize_behavior``: the merge's vehicles keep IDM's class exponent."""
     rng, _ = seeding.np_random(int(seed))
+    # the road as reset() builds it (its cache entry is keyed by the episode's own config), then the defaults
+    network, _ = scenario_road("merge", config)
     config = merge_config(config)
     lanes, count = int(config["lanes_count"]), int(config["vehicles_count"])
     if count + 2 > capacity:
         raise ValueError(f"{count} vehicles, the AV and the merging vehicle do not fit the world's {capacity} "
                          "vehicle slots")
-    network, _ = scenario_road("merge", config)
     max_pos = config["before_merge_length"] + config["converge_merge_length"] + config["parallel_merge_length"]
     out = _empty_spawn(capacity)
     _place(out, 0, network.get_lane(("a", "b", lanes - 1)).position(MERGE_EGO_LON, 0.0), MERGE_EGO_SPEED,
