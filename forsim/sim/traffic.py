@@ -22,11 +22,11 @@ same two steps are pure functions over a :class:`Traffic` state on a :class:`for
 Where this departs from highway-env, and why:
 
 - highway-env decides vehicle by vehicle, so the abort test of 1b sees the target lanes that vehicles
-  earlier in ``road.vehicles`` chose in the same frame. Here it sees, for those vehicles, the targets after
-  their ``follow_road`` of this frame (on a road of several sections, as the merge's, a vehicle reaching its
-  lane's end targets the next section's lane: it then counts as changing into it), and the frame's start for
-  the others (one batched pass). The two differ only when a vehicle aborts or starts a MOBIL lane change in the
-  same frame as another one further down the list changes into that lane close behind it.
+  earlier in ``road.vehicles`` chose in the same frame (their ``follow_road``, MOBIL and abort). The batched
+  pass reproduces that order (:func:`_aborted`: MOBIL's verdicts read no one's target, the aborts are repeated
+  until none changes). What remains: a CBV handed back to IDM re-targets its lane before the batched pass,
+  where highway-env does it in its own turn of the loop, so in that one frame a vehicle before it could see
+  its stale target.
 - Neighbours (``Road.neighbour_vehicles``) with equal longitudinal coordinates: highway-env keeps the last
   of equals as the front vehicle, here the first.
 - Routes (``vehicle.route``) are not modelled: on the roads covered (the highway, the merge) no vehicle has one.
