@@ -95,7 +95,10 @@ def blocked_forward(forward, features: TensorDict, d_model: int, reduce=None) ->
         out = forward(part)
         return out if reduce is None else reduce(part, out)
 
-    out = run(f) if f.shape[0] <= block else torch.cat([run(part) for part in f.split(block)])
+    # With autograd on (training), every block's activations are kept for the backward pass: blocks would
+    # bound no memory, and joining them costs ~10% of a pre-training step (0.54 s against 0.62 s per 256 samples).
+    one = f.shape[0] <= block or torch.is_grad_enabled()
+    out = run(f) if one else torch.cat([run(part) for part in f.split(block)])
     return out.reshape(batch)
 
 
