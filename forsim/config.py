@@ -21,6 +21,8 @@ from importlib import resources
 
 from omegaconf import DictConfig, OmegaConf
 
+from forsim.device import device_problems
+
 CONFIG_MODULE = "forsim.conf"
 CONFIG_PATH = f"pkg://{CONFIG_MODULE}"
 CONFIG_NAME = "config"
@@ -301,6 +303,7 @@ def validate(cfg: DictConfig) -> None:
         problems += _frea_problems(get)
     if get("world.name") == "torch":
         problems += _torch_world_problems(get)
+    problems += device_problems(get("device") if get("device") is not None else "cpu")
 
     if problems:
         raise ConfigError("invalid config:\n  - " + "\n  - ".join(problems)

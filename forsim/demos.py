@@ -322,7 +322,7 @@ def _scene_fields() -> list[str]:
 
 def load_demos(path: Path, key: dict) -> TensorDict:
     """Load and validate a cache file; raise if it is from another config, version or is damaged."""
-    payload = torch.load(path, weights_only=True)
+    payload = torch.load(path, weights_only=True, map_location="cpu")  # the logs are the host's
     if payload.get("version") != DEMOS_VERSION or payload.get("key") != config_hash(key):
         raise CorruptCacheError(f"{path} holds logs of another version or config")
     fields = payload["scene"]

@@ -30,6 +30,7 @@ reward: it is dropped with a warning.
 
 from __future__ import annotations
 
+import copy
 import logging
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,7 @@ from tqdm.auto import tqdm
 
 from forsim.cache import atomic_write
 from forsim.demos import episode_seeds, process_workers, spawn_pool
+from forsim.device import run_device
 from forsim.envs.batched import make_closed_loop_env
 from forsim.envs.highway import GROUP
 from forsim.envs.mix import is_mix
@@ -212,7 +214,7 @@ def run_episodes_batched(env, policy: TrafficPolicy, seeds: list[int], progress:
         td = env.step(td)
         step = td.cpu()  # the log is built on the host (a no-op on device=cpu): one copy per decision step
         obs = step["next"]
-        worlds = torch.as_tensor(np.flatnonzero(active))
+        worlds = torch.as_tensor(np.flatnonzero(active), device="cpu")  # rows of the host's copy
         rows = _new_frames_batched(obs, worlds, frames, episode, seed, env.world.scenario, tick + 1, dt,
                                    env.world.traffic.crashed.cpu(), env.frame_on_road.cpu())
         rows["reward"] = _step_rewards_batched(rows, step, tick + frames, worlds)
@@ -237,6 +239,7 @@ def _play(cfg_plain: dict, planner, seeds: list[int], episodes: list[int], progr
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.create(cfg_plain)
+    planner = planner.to(run_device(cfg))  # a worker's copy comes from the host
     policy = TrafficPolicy(planner, cfg.model, mode="greedy") if isinstance(planner, Planner) else planner
     batch = min(int(OmegaConf.select(cfg, "world.batch", default=1)), len(seeds))
     env = make_closed_loop_env(cfg, batch, reward=cfg.reward, duration=float(cfg.budget.eval.duration))
@@ -263,8 +266,9 @@ def play_evaluation(cfg: Any, planner, seeds: list[int], workers: int = 1) -> pd
         return _play(plain, planner, seeds, list(range(len(seeds))), progress=True)
     shares = [list(range(len(seeds)))[k::workers] for k in range(workers)]  # interleaved: mixed lengths
     log.info("evaluation: %d episodes in %d processes", len(seeds), workers)
+    host = copy.deepcopy(planner).cpu()  # each process places its copy (no device memory shared across processes)
     with spawn_pool(workers) as pool:
-        parts = list(pool.map(_play_in_worker, [plain] * workers, [planner] * workers,
+        parts = list(pool.map(_play_in_worker, [plain] * workers, [host] * workers,
                               [[seeds[i] for i in share] for share in shares], shares))
     return pd.concat(parts).sort_values("episode", kind="stable").reset_index(drop=True)
 

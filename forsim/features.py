@@ -279,7 +279,8 @@ def featurize(scene: Scene, center: torch.Tensor, cfg_model) -> TensorDict:
     route = None
     if scene.agent_route is not None:  # the centre's route lanes [B, R]
         R_route = scene.agent_route.shape[-1]
-        route = scene.agent_route.expand(*S, N, R_route).reshape(-1, N, R_route)[torch.arange(B), center]
+        rows = torch.arange(B, device=center.device)
+        route = scene.agent_route.expand(*S, N, R_route).reshape(-1, N, R_route)[rows, center]
     # Lanes no state of the batch has, and points past every lane's last valid one, change no output:
     # they are cut (a highway Scene padded to a junction's shape, env=mix, then costs what it does alone).
     scene = trim_lanes(scene)

@@ -51,6 +51,7 @@ from tqdm.auto import tqdm
 from forsim.algos import Need, make_loss, make_teacher, teacher_candidate, teacher_reward
 from forsim.cache import atomic_write, config_hash
 from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds
+from forsim.device import run_device
 from forsim.envs.batched import make_closed_loop_env
 from forsim.envs.highway import GROUP
 from forsim.models.planner import Planner
@@ -119,7 +120,7 @@ def read_checkpoint(path: Path, cfg: DictConfig, version: int) -> dict | None:
     if not path.exists():
         return None
     try:
-        ckpt = torch.load(path, weights_only=False)
+        ckpt = torch.load(path, weights_only=False, map_location="cpu")  # load_state_dict places it
     except Exception as err:  # noqa: BLE001
         raise RuntimeError(f"{path} is not a readable training checkpoint ({err}); move it away to start "
                            "this run afresh") from err
@@ -184,18 +185,19 @@ def real_futures(scenes: Scene, episode: torch.Tensor, frames: int, horizon: int
     """
     S, N, H, F = scenes.agents.shape
     future = scenes.agents.new_zeros(S, N, horizon, F)
-    valid = torch.zeros(S, N, horizon, dtype=torch.bool)
+    valid = scenes.agent_valid.new_zeros(S, N, horizon)
     ids = torch.where(scenes.agent_valid[..., -1], scenes.agent_id, -2)
+    steps = torch.arange(S, device=episode.device)
     for j in range(1, math.ceil(horizon / frames) + 1):
-        src = torch.arange(S) + j
+        src = steps + j
         ok_step = src < S
         src = src.clamp(max=S - 1)
         same = ok_step & (episode[src] == episode)
         match = (ids[:, :, None] == scenes.agent_id[src][:, None, :]) & (ids[:, :, None] >= 0) & same[:, None, None]
         found = match.any(-1)  # [S, N]
         where = match.float().argmax(-1)  # [S, N] agent row at step t + j
-        new = scenes.agents[src][torch.arange(S)[:, None], where][:, :, H - frames:]  # [S, N, frames, F]
-        new_valid = scenes.agent_valid[src][torch.arange(S)[:, None], where][:, :, H - frames:] & found[..., None]
+        new = scenes.agents[src][steps[:, None], where][:, :, H - frames:]  # [S, N, frames, F]
+        new_valid = scenes.agent_valid[src][steps[:, None], where][:, :, H - frames:] & found[..., None]
         lo, hi = (j - 1) * frames, min(j * frames, horizon)
         future[:, :, lo:hi] = new[:, :, : hi - lo]
         valid[:, :, lo:hi] = new_valid[:, :, : hi - lo]
@@ -225,15 +227,15 @@ class FineTuner(Checkpointed):
     def __init__(self, cfg: DictConfig, pre: Pretrained, run_dir: Path, progress: bool = True) -> None:
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
         a, m = cfg.algo, cfg.model
-        self.dt = float(cfg.env.dt)
-        self.planner = copy.deepcopy(pre.planner)
+        self.dt, self.device = float(cfg.env.dt), run_device(cfg)
+        self.planner = copy.deepcopy(pre.planner).to(self.device)
         for p in self.planner.parameters():
             p.requires_grad_(False)
         self.planner.score_head.requires_grad_(True)
         self.old_planner = copy.deepcopy(self.planner).requires_grad_(False).eval()
-        self.ref_planner = pre.planner  # frozen pre-trained policy (GRPO's KL reference, the probe's IL)
-        self.predictor = copy.deepcopy(pre.predictor).requires_grad_(False).eval()
-        self.loss = make_loss(a, self.planner)
+        self.ref_planner = pre.planner.to(self.device)  # frozen pre-trained (GRPO's KL reference, the probe's IL)
+        self.predictor = copy.deepcopy(pre.predictor).requires_grad_(False).eval().to(self.device)
+        self.loss = make_loss(a, self.planner).to(self.device)  # and its value net
         self.needs = self.loss.needs
         self.teacher = make_teacher(a, int(m.horizon), self.dt)
         if Need.TEACHER in self.needs and self.teacher is None:
@@ -296,7 +298,7 @@ class FineTuner(Checkpointed):
             batch = next(iter(collector))
         finally:
             collector.shutdown()
-        return batch
+        return batch.to(self.device)  # highway-env's steps are the host's: the window goes to the device once
 
     def rows(self, batch: TensorDict) -> tuple[TensorDict, TensorDict]:
         """One row per (step, occupied slot) with the keys of ``forsim.algos``' data contract, and the
@@ -321,14 +323,15 @@ class FineTuner(Checkpointed):
         a, nxt = batch[GROUP], batch["next", GROUP]
         n = a.batch_size[1]
         episode_done = batch["next", "done"].reshape(T, 1).expand(T, n)
-        last = torch.zeros(T, n, dtype=torch.bool)
+        device = a["mask"].device
+        last = torch.zeros(T, n, dtype=torch.bool, device=device)
         last[-1] = True
         next_embedding = torch.cat([a["embedding"][1:], self.policy.plan(batch["next"][-1])["embedding"][None]])
         td = TensorDict(
             query=a["query"], valid=a["cand_valid"], action=a["action_index"], old_logits=a["logits"],
             action_log_prob=a["action_log_prob"], embedding=a["embedding"], mask=a["mask"],
             candidates=a["candidates"], ref_index=a["ref_index"], agent_index=a["agent_index"],
-            step=torch.arange(T)[:, None].expand(T, n).clone(),
+            step=torch.arange(T, device=device)[:, None].expand(T, n).clone(),
             next=TensorDict(
                 reward=nxt["reward"], embedding=next_embedding,
                 done=(nxt["done"].squeeze(-1) | episode_done | last)[..., None],
@@ -352,14 +355,16 @@ class FineTuner(Checkpointed):
         if Need.RETURNS in self.needs:
             self.loss.compute_returns(td)
         rows = td[td["mask"]]
-        episode = torch.cat([torch.zeros(1, dtype=torch.long), batch["next", "done"].reshape(T)[:-1].long().cumsum(0)])
+        done = batch["next", "done"].reshape(T)
+        episode = torch.cat([done.new_zeros(1, dtype=torch.long), done[:-1].long().cumsum(0)])
         future, future_valid = real_futures(scene, episode, self.env.frames, int(self.cfg.model.horizon))
         steps = TensorDict(scene=scene, future=future, future_valid=future_valid, batch_size=[T])
         return rows, steps
 
     def update(self, rows: TensorDict, steps: TensorDict) -> dict[str, float]:
         bs = int(self.cfg.algo.batch_size)
-        rb = ReplayBuffer(storage=LazyTensorStorage(len(rows)), sampler=SamplerWithoutReplacement(), batch_size=bs)
+        rb = ReplayBuffer(storage=LazyTensorStorage(len(rows), device=rows["query"].device),
+                          sampler=SamplerWithoutReplacement(), batch_size=bs)
         rb.extend(rows.exclude("candidates"))
         sums: dict[str, float] = {}
         count = 0
@@ -437,7 +442,7 @@ class FineTuner(Checkpointed):
                 r = rows["returns"]
                 scalars["return_mean"] = float(r[valid].mean())
                 spread = torch.where(valid, r, torch.nan)
-                scalars["return_group_std"] = float(np.nanmean(np.nanstd(spread.numpy(), axis=-1)))
+                scalars["return_group_std"] = float(np.nanmean(np.nanstd(spread.cpu().numpy(), axis=-1)))
             for key, value in scalars.items():
                 self.logger.log_scalar(key, value, step=it + 1)
             metrics = scalars

@@ -23,6 +23,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from forsim.algos.common import select_action
+from forsim.device import policy_call
 from forsim.envs.highway import GROUP
 from forsim.features import featurize, to_world
 from forsim.models.planner import Planner
@@ -68,6 +69,10 @@ class TrafficPolicy(nn.Module):
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
+        policy_call(self.planner, td, GROUP, self._act)  # on the planner's device
+        return td
+
+    def _act(self, td: TensorDictBase) -> None:
         plan = self.plan(td)
         valid = plan["cand_valid"]
         has = valid.any(-1)
@@ -80,4 +85,3 @@ class TrafficPolicy(nn.Module):
         td.set((GROUP, "action_log_prob"), logp.masked_fill(~has, 0.0))
         for key, value in plan.items():
             td.set((GROUP, key), value)
-        return td

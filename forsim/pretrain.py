@@ -38,6 +38,7 @@ from tqdm.auto import tqdm
 from forsim.cache import CorruptCacheError, cached, config_hash
 from forsim.config import CONFIG_NAME, CONFIG_PATH, register, validate
 from forsim.demos import demos_key, load_or_build_demos
+from forsim.device import run_device
 from forsim.features import featurize, to_agent
 from forsim.models.planner import Planner, along_track
 from forsim.models.predictor import Predictor, predictor_loss
@@ -67,6 +68,11 @@ class Pretrained:
     predictor: Predictor
     metrics: dict
 
+    def to(self, device) -> Pretrained:
+        """Both models on ``device`` (in place; returns self)."""
+        self.planner.to(device), self.predictor.to(device)
+        return self
+
 
 # --- samples and targets --------------------------------------------------------------------------
 
@@ -89,7 +95,7 @@ def split_by_episode(samples: torch.Tensor, episode: torch.Tensor, val_fraction:
     episode may have none: its AV crashed at once, or no vehicle came near it)."""
     episodes = episode[samples[:, 0]].unique()
     g = torch.Generator().manual_seed(seed)
-    perm = episodes[torch.randperm(len(episodes), generator=g)]
+    perm = episodes[torch.randperm(len(episodes), generator=g, device=g.device)]
     n_val = max(1, round(val_fraction * len(episodes))) if len(episodes) > 1 else 0
     val_eps = perm[:n_val]
     is_val = torch.isin(episode[samples[:, 0]], val_eps)
@@ -118,7 +124,7 @@ def batch(logs: TensorDict, pairs: torch.Tensor, cfg_model) -> TensorDict:
     origin = feats["origin"]
     future = logs["future"][s][..., :T, :]  # [b, N, T, F]
     points = state_to_points(agent_state(future))  # [b, N, T, 6] world frame
-    target = to_agent(points[torch.arange(len(a)), a], origin[:, :2], origin[:, 2])
+    target = to_agent(points[torch.arange(len(a), device=a.device), a], origin[:, :2], origin[:, 2])
     nidx = feats["neighbor_index"].clamp_min(0)
     nb = points.gather(1, nidx[:, :, None, None].expand(-1, -1, T, 6))
     nb = to_agent(nb, origin[:, None, :2], origin[:, None, 2])
@@ -147,18 +153,19 @@ def fit_lon_accel(target: torch.Tensor, speed: torch.Tensor, n_lon: int, dt: flo
     slower twin drifts several m/s below the traffic. Coordinate descent from the quantiles of the
     samples' least-squares constant accelerations. target ``[b, T, 6]`` agent frame, speed ``[b]``."""
     T = target.shape[1]
-    t = torch.arange(1, T + 1, dtype=target.dtype) * dt
+    t = torch.arange(1, T + 1, dtype=target.dtype, device=target.device) * dt
     basis = 0.5 * t**2
     fitted = ((target[..., 0] - speed[:, None] * t) * basis).sum(-1) / (basis**2).sum()
-    grid = torch.linspace(lo, hi, round((hi - lo) / step) + 1, dtype=target.dtype)
+    grid = torch.linspace(lo, hi, round((hi - lo) / step) + 1, dtype=target.dtype, device=target.device)
+    modes = torch.arange(n_lon, device=target.device)
     cost = torch.cat([(along_track(v, grid, T, dt) - x[:, None, :, 0]).abs().mean(-1)  # [b, grid]
                       for v, x in zip(speed.split(4096), target.split(4096), strict=True)])
-    start = torch.quantile(fitted, (torch.arange(n_lon, dtype=target.dtype) + 0.5) / n_lon).clamp(lo, hi)
+    start = torch.quantile(fitted, (modes.to(target.dtype) + 0.5) / n_lon).clamp(lo, hi)
     pick = (start[:, None] - grid).abs().argmin(-1)
     for _ in range(iters):
         before = pick.clone()
         for k in range(n_lon):
-            others = pick[torch.arange(n_lon) != k]
+            others = pick[modes != k]
             # Each sample's best other mode (+inf when there is none), against every grid choice for mode k.
             best_other = torch.cat([cost[:, others], torch.full_like(cost[:, :1], torch.inf)], 1).amin(-1, True)
             far = ((grid[:, None] - grid[others]).abs() >= min_separation - 1e-6).all(-1)
@@ -181,7 +188,7 @@ def target_mode(target: torch.Tensor, refs: torch.Tensor, ref_point_valid: torch
     _, d, _ = project_to_polyline(late, refs[:, :, None, :, :2], ref_point_valid[:, :, None, :])
     offset = torch.where(ref_mask, d.abs().mean(-1), torch.inf)  # [b, R]
     ref = offset.argmin(-1)
-    on_ref = trajectories[torch.arange(len(ref)), ref]  # [b, Nl, T, 6]
+    on_ref = trajectories[torch.arange(len(ref), device=ref.device), ref]  # [b, Nl, T, 6]
     ade = torch.linalg.vector_norm(on_ref[..., :2] - target[:, None, :, :2], dim=-1).mean(-1)
     return ref, ade.argmin(-1)
 
@@ -196,7 +203,7 @@ def losses(planner: Planner, predictor: Predictor, b: TensorDict, dt: float) -> 
         # Modes assigned by their anchors, not by the moving candidates: a sample's label stays put,
         # so the scores' cross-entropy has a fixed target and each mode's residual its own samples.
         ref, lon = target_mode(b["target"], f["refs"], f["ref_point_valid"], f["ref_mask"], planner.anchors(f))
-    rows = torch.arange(n)
+    rows = torch.arange(n, device=logits.device)
     winner = traj[rows, ref, lon]  # [b, T, 6]
     # L1 on the positions: the futures are mostly within decimetres of the anchors, where SmoothL1's
     # quadratic part gives the residuals almost no gradient next to the score's cross-entropy.
@@ -219,11 +226,12 @@ def evaluate_heldout(planner: Planner, predictor: Predictor, logs: TensorDict, p
     """minADE over candidates, top-score candidate ADE, predictor ADE, each with the ADE of
     constant-velocity extrapolation of the same agents (metres, averaged over samples / agents)."""
     planner.eval(), predictor.eval()
+    device = planner.lon_accel.device
     sums = dict(min_ade=0.0, top_ade=0.0, cv_ade=0.0, pred_ade=0.0, pred_cv_ade=0.0)
     n_plan, n_pred = 0, 0
-    steps = torch.arange(1, cfg_model.horizon + 1, dtype=torch.float32) * dt
+    steps = torch.arange(1, cfg_model.horizon + 1, dtype=torch.float32, device=device) * dt
     for chunk in pairs.split(batch_size):
-        b = batch(logs, chunk, cfg_model)
+        b = batch(logs, chunk, cfg_model).to(device)
         f, target = b["features"], b["target"]
         out = planner(f)
         traj = out["trajectories"].flatten(1, 2)  # [b, G, T, 6]
@@ -254,10 +262,11 @@ def evaluate_heldout(planner: Planner, predictor: Predictor, logs: TensorDict, p
 
 
 def train(cfg: DictConfig, logs: TensorDict, log_dir: Path | None = None, progress: bool = True) -> Pretrained:
-    """Pre-train a planner and a predictor on ``logs``; deterministic for ``cfg.seed``."""
+    """Pre-train a planner and a predictor on ``logs`` (host tensors) on ``cfg.device``; deterministic for
+    ``cfg.seed`` on one kind of device (the initial weights and the sample order are drawn on the host)."""
     torch.manual_seed(cfg.seed)
-    m, p, dt = cfg.model, cfg.budget.pretrain, float(cfg.env.dt)
-    planner, predictor = Planner.from_cfg(m, dt=dt), Predictor.from_cfg(m, dt=dt)
+    m, p, dt, device = cfg.model, cfg.budget.pretrain, float(cfg.env.dt), run_device(cfg)
+    planner, predictor = Planner.from_cfg(m, dt=dt).to(device), Predictor.from_cfg(m, dt=dt).to(device)
     params = list(planner.parameters()) + list(predictor.parameters())
     opt = torch.optim.AdamW(params, lr=float(p.get("lr", 1e-3)), weight_decay=float(p.get("weight_decay", 1e-4)))
     samples = make_samples(logs, m.horizon, p.get("radius"))
@@ -275,11 +284,13 @@ def train(cfg: DictConfig, logs: TensorDict, log_dir: Path | None = None, progre
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=float(p.get("lr", 1e-3)),
                                                 total_steps=int(p.epochs) * steps_per_epoch)
     best, best_state, bad, step = math.inf, None, 0, 0
-    train_data, val_data = batches(logs, train_pairs, m), batches(logs, val_pairs, m)
+    # Featurized once on the host (the logs' side), then moved to the device whole.
+    train_data, val_data = batches(logs, train_pairs, m).to(device), batches(logs, val_pairs, m).to(device)
     bar = tqdm(range(int(p.epochs)), desc="pre-training", unit="epoch", disable=not progress)
     for epoch in bar:
         planner.train(), predictor.train()
-        for chunk in torch.randperm(len(train_pairs), generator=g).split(int(p.batch_size)):
+        order = torch.randperm(len(train_pairs), generator=g, device=g.device).to(device)
+        for chunk in order.split(int(p.batch_size)):
             terms = losses(planner, predictor, train_data[chunk], dt)
             opt.zero_grad(set_to_none=True)
             terms["loss"].backward()
@@ -317,9 +328,9 @@ def validation_loss(planner, predictor, logs, pairs, cfg_model, dt, batch_size: 
                     data: TensorDict | None = None) -> float:
     """The mean loss over ``pairs`` (``data``: their :func:`batches`, if already computed)."""
     planner.eval(), predictor.eval()
-    data = batches(logs, pairs, cfg_model) if data is None else data
+    data = batches(logs, pairs, cfg_model).to(planner.lon_accel.device) if data is None else data
     total = 0.0
-    for rows in torch.arange(len(pairs)).split(batch_size):
+    for rows in torch.arange(len(pairs), device=planner.lon_accel.device).split(batch_size):
         total += losses(planner, predictor, data[rows], dt)["loss"].item() * len(rows)
     return total / len(pairs)
 
@@ -359,7 +370,7 @@ def load_checkpoint(path: str | Path, cfg_model, dt: float = 0.1) -> Pretrained:
         raise FileNotFoundError(f"pre-trained checkpoint {path} does not exist: check the path, or leave "
                                 "pretrain_checkpoint=null to pre-train (or reuse the cache)")
     try:
-        ckpt = torch.load(path, weights_only=True)
+        ckpt = torch.load(path, weights_only=True, map_location="cpu")  # made on any device
     except Exception as err:  # noqa: BLE001 - truncated, not a torch file, ...
         raise CorruptCacheError(f"{path} is not a readable checkpoint ({err})") from err
     if not isinstance(ckpt, dict) or ckpt.get("version") != PRETRAIN_VERSION or "model" not in ckpt:
@@ -380,10 +391,11 @@ def load_checkpoint(path: str | Path, cfg_model, dt: float = 0.1) -> Pretrained:
 
 def load_or_pretrain(cfg: DictConfig, logs: TensorDict | None = None, progress: bool = True) -> Pretrained:
     """``cfg.pretrain_checkpoint`` if given, else the cached result for this config, else train it
-    (building or loading the driving logs first) and cache it."""
+    (building or loading the driving logs first) and cache it; on ``cfg.device``. The cache entry does not
+    depend on the device: weights pre-trained on one are reused on another."""
     dt = float(cfg.env.dt)
     if cfg.get("pretrain_checkpoint"):
-        return load_checkpoint(cfg.pretrain_checkpoint, cfg.model, dt)
+        return load_checkpoint(cfg.pretrain_checkpoint, cfg.model, dt).to(run_device(cfg))
     path = pretrain_path(cfg)
 
     def build() -> Pretrained:
@@ -393,7 +405,8 @@ def load_or_pretrain(cfg: DictConfig, logs: TensorDict | None = None, progress: 
         return train(cfg, data, log_dir=log_dir, progress=progress)
 
     return cached(path, build=build, save=lambda r, tmp: save_checkpoint(r, tmp, cfg.model),
-                  load=lambda p: load_checkpoint(p, cfg.model, dt), what="pre-trained planner and predictor")
+                  load=lambda p: load_checkpoint(p, cfg.model, dt),
+                  what="pre-trained planner and predictor").to(run_device(cfg))
 
 
 def format_metrics(metrics: dict) -> str:

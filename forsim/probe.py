@@ -52,10 +52,12 @@ class ProbeSet:
         logs = world_logs(cfg, seeds, float(p.duration), progress=False)  # the real domain's own drivers
         pairs = make_samples(logs, 1, radius=float(cfg.budget.pretrain.radius))
         generator = torch.Generator().manual_seed(int(cfg.seed))
-        pairs = pairs[torch.randperm(len(pairs), generator=generator)[: int(p.states)]]
+        pairs = pairs[torch.randperm(len(pairs), generator=generator, device=generator.device)[: int(p.states)]]
         was_training = pretrained.training
         pretrained.eval()
-        out = pretrained(featurize(logs["scene"][pairs[:, 0]], pairs[:, 1], cfg.model))
+        # The logs are the host's; the probe's queries live with the planner (cfg.device).
+        features = featurize(logs["scene"][pairs[:, 0]], pairs[:, 1], cfg.model).to(pretrained.lon_accel.device)
+        out = pretrained(features)
         pretrained.train(was_training)
         query, valid = out["query"].flatten(1, 2), out["valid"].flatten(1)
         keep = valid.any(-1)

@@ -571,7 +571,7 @@ def _planner_of_run(cfg, run: str | None):
     pre = load_or_pretrain(cfg)
     planner = pre.planner
     if run is not None and (Path(run) / "finetune.pt").exists():
-        ckpt = torch.load(Path(run) / "finetune.pt", weights_only=False)
+        ckpt = torch.load(Path(run) / "finetune.pt", weights_only=False, map_location="cpu")
         planner.load_state_dict(ckpt["planner"])
         log.info("planner: fine-tuned weights of %s", run)
     return planner

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import pandas as pd
 import pytest
 import torch
 
+from forsim.device import strict_placement
 from forsim.finetune import FineTuner, NonFiniteLossError, real_futures
 from forsim.run import run
 from forsim.scene import MAX_BRANCHES, Scene
@@ -25,7 +27,8 @@ def cfg_for(cache_dir, *overrides):
 def test_every_algo_completes_tiny_with_finite_losses_and_scalars(algo, cache_dir, tiny_pretrained, tmp_path):
     others = "others=constant_action" if algo == "grpo" else "others=stepwise"
     cfg = cfg_for(cache_dir, f"algo={algo}", others)
-    out = FineTuner(cfg, tiny_pretrained, tmp_path, progress=False).run()
+    with strict_placement():  # every tensor the algo, its forward simulation and the world make is on cfg.device
+        out = FineTuner(cfg, tiny_pretrained, tmp_path, progress=False).run()
     assert (tmp_path / "finetune.pt").exists()
     scalars = tmp_path / "finetune" / "scalars"
     losses = sorted(p.stem for p in scalars.glob("loss_*.csv"))
@@ -107,9 +110,10 @@ def test_nan_loss_stops_naming_the_term_and_keeps_the_last_good_checkpoint(cache
 
 def test_two_runs_with_the_same_seed_give_identical_metrics(cache_dir, tiny_pretrained, tmp_path):
     cfg = cfg_for(cache_dir, "algo=ppo")
-    for name in ("a", "b"):
+    for name, placement in (("a", contextlib.nullcontext), ("b", strict_placement)):
         torch.manual_seed(0)
-        run(cfg, tmp_path / name)
+        with placement():  # the second run also checks that fine-tuning and evaluation place every tensor
+            run(cfg, tmp_path / name)
     a = pd.read_csv(tmp_path / "a" / "metrics.csv")
     b = pd.read_csv(tmp_path / "b" / "metrics.csv")
     pd.testing.assert_frame_equal(a, b)

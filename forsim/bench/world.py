@@ -117,13 +117,14 @@ def _closed_loop(cfg, args) -> tuple[float, float]:
     import torch
     from torchrl.envs.utils import step_mdp
 
+    from forsim.device import HostSyncs
     from forsim.envs.batched import make_batched_env
     from forsim.envs.highway import make_env
     from forsim.models.planner import Planner
     from forsim.policy import TrafficPolicy
 
     torch.manual_seed(args.seed)
-    policy = TrafficPolicy(Planner.from_cfg(cfg.model).eval(), cfg.model, mode="greedy")
+    policy = TrafficPolicy(Planner.from_cfg(cfg.model).to(args.device).eval(), cfg.model, mode="greedy")
     steps_per_episode = float(cfg.env.duration) / float(cfg.env.decision_period)
     single = make_env(cfg, seed=args.seed)
     overrides = [f"model={args.model}", f"env={args.env}", "world=torch", f"device={args.device}"]
@@ -139,4 +140,11 @@ def _closed_loop(cfg, args) -> tuple[float, float]:
         rates.append(worlds / per_step / steps_per_episode)
     print(f"closed loop ({args.model} planner driving {int(cfg.env.n_cbv)} CBVs per world, greedy, Scene and reward): "
           f"highway-env {rates[0]:.3f} episodes/s, torch E={args.closed_loop} {rates[1]:.3f} episodes/s")
+    with HostSyncs() as syncs:  # after the timing: counting costs Python time per torch call
+        for _ in range(args.closed_loop_steps):
+            td = batched.maybe_reset(step_mdp(batched.step(policy(td))))
+    per = args.closed_loop_steps
+    sites = sorted(syncs.counts.items(), key=lambda kv: -kv[1])[:6]
+    print(f"  host reads per decision step of the batched closed loop (each a wait on a GPU): {syncs.total / per:.1f}; "
+          "most: " + ", ".join(f"{site} {n / per:.1f}" for site, n in sites))
     return rates[0], rates[1]

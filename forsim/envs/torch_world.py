@@ -393,7 +393,8 @@ class TorchWorld:
 
     def reset(self, seeds: Sequence[int], envs: Sequence[int] | torch.Tensor | None = None) -> None:
         """Start new episodes in worlds ``envs`` (default: all, in order) with highway-env seeds ``seeds``."""
-        envs = torch.arange(self.E) if envs is None else torch.as_tensor(envs, dtype=torch.int64).reshape(-1)
+        envs = (torch.arange(self.E, device=self.device) if envs is None
+                else torch.as_tensor(envs, dtype=torch.int64, device=self.device).reshape(-1))
         seeds = [int(s) for s in seeds]
         if len(seeds) != len(envs):
             raise ValueError(f"reset: {len(seeds)} seeds for {len(envs)} worlds")
@@ -598,7 +599,8 @@ class TorchWorld:
 
         def take(field, fill, dtype):
             out = torch.full((E, L), fill, dtype=dtype, device=dev)
-            out[:, :nk] = torch.where(kept_ok, field.gather(1, kept).to(dtype), torch.as_tensor(fill, dtype=dtype))
+            out[:, :nk] = torch.where(kept_ok, field.gather(1, kept).to(dtype),
+                                       torch.as_tensor(fill, dtype=dtype, device=dev))
             return out
 
         def remapped(field):
@@ -653,7 +655,8 @@ def import_vehicles(torch_world: TorchWorld, env: int, vehicles: Sequence, keys:
         t.target_lane[env, n] = index[tuple(v.target_lane_index)]
         t.crashed[env, n] = bool(v.crashed)
         t.has_impact[env, n] = v.impact is not None
-        t.impact[env, n] = torch.as_tensor(v.impact if v.impact is not None else (0.0, 0.0), dtype=t.impact.dtype)
+        t.impact[env, n] = torch.as_tensor(v.impact if v.impact is not None else (0.0, 0.0), dtype=t.impact.dtype,
+                                           device=t.impact.device)
     torch_world.overridden[env] = False
 
 

@@ -37,6 +37,7 @@ from torch import nn
 
 from forsim.cache import cached, config_hash
 from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds, world_key
+from forsim.device import run_device
 from forsim.frea.observation import AV_ROW, av_observation, av_violates, constraint, nearest_distance
 from forsim.policy import scene_of
 from forsim.scene import AgentFeature, Scene
@@ -201,7 +202,8 @@ def collect_transitions(cfg: Any, progress: bool = False) -> TensorDict:
     env = make_closed_loop_env(cfg, int(budget["worlds"]))
     env.set_seed(data_seed(cfg))
     limits = (float(cfg.algo.control_limits.acceleration), float(cfg.algo.control_limits.steering))
-    policy = FREAPolicy(make_actor(cfg.algo.policy.hidden), limits, float(cfg.algo.goal_distance), mode="random")
+    policy = FREAPolicy(make_actor(cfg.algo.policy.hidden), limits, float(cfg.algo.goal_distance),
+                        mode="random").to(run_device(cfg))
     worlds = env.batch_size.numel()  # the steps shared by the worlds (rounded up); transitions are independent
     batch = collect(env, policy, worlds * math.ceil(int(budget["feasibility"]["steps"]) / worlds))
     batch = batch.reshape(-1)
@@ -227,8 +229,10 @@ def train_feasibility(cfg: Any, data: TensorDict, progress: bool = False) -> tup
     if len(data) == 0:
         raise ValueError("feasibility: no logged AV transition has a vehicle within "
                          f"algo.feasibility.radius={f.radius} m; raise budget.frea.feasibility.steps")
+    device = run_device(cfg)
+    data = data.to(device)
     model = FeasibilityModel(data["state"].shape[-1], data["action"].shape[-1], tuple(f.hidden),
-                             float(f.safe) if f.init_safe else None)
+                             float(f.safe) if f.init_safe else None).to(device)
     make_opt = instantiate(f.optimizer)
     q_opt = make_opt([*model.q1.parameters(), *model.q2.parameters()])
     v_opt = make_opt(model.v.parameters())
@@ -237,7 +241,7 @@ def train_feasibility(cfg: Any, data: TensorDict, progress: bool = False) -> tup
     gen = torch.Generator().manual_seed(int(f.data_seed))
     losses = {}
     for _ in tqdm(range(updates), desc="feasibility", unit="step", disable=not progress):
-        mb = data[torch.randint(len(data), (int(f.batch_size),), generator=gen)]
+        mb = data[torch.randint(len(data), (int(f.batch_size),), generator=gen, device=gen.device).to(device)]
         v_loss = model.value_loss(mb["state"], mb["action"], float(f.expectile))
         v_opt.zero_grad(set_to_none=True)
         v_loss.backward()
@@ -279,7 +283,7 @@ def feasibility_stage(cfg: Any, progress: bool = True) -> FeasibilityModel:
                 "weights": model.state_dict(), "info": info}
 
     def load(p: Path) -> dict:
-        entry = torch.load(p, weights_only=False)
+        entry = torch.load(p, weights_only=False, map_location="cpu")  # made on any device
         if entry.get("key") != key:
             made = entry.get("key", {})
             differ = sorted(k for k in set(key) | set(made) if made.get(k) != key.get(k))
@@ -289,4 +293,4 @@ def feasibility_stage(cfg: Any, progress: bool = True) -> FeasibilityModel:
     entry = cached(path, build, save=lambda e, p: torch.save(e, p), load=load, what="feasibility model")
     model = FeasibilityModel(entry["state_dim"], entry["action_dim"], entry["hidden"])
     model.load_state_dict(entry["weights"])
-    return model.eval()
+    return model.to(run_device(cfg)).eval()

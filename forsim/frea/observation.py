@@ -62,7 +62,7 @@ def nearest_rows(scene: Scene, centre: torch.Tensor, k: int, exclude: torch.Tens
     xy = cur[..., [AgentFeature.X, AgentFeature.Y]]
     c_xy = torch.take_along_dim(xy, centre[..., None].clamp_min(0), dim=-2)  # [*B, Q, 2]
     dist = torch.linalg.vector_norm(xy[..., None, :, :] - c_xy[..., :, None, :], dim=-1)  # [*B, Q, N]
-    rows = torch.arange(cur.shape[-2])
+    rows = torch.arange(cur.shape[-2], device=cur.device)
     out = ~present[..., None, :] | (rows == centre[..., None])
     if exclude is not None:
         out |= rows == exclude[..., None]
@@ -144,7 +144,7 @@ def cbv_observation(scene: Scene, cbv: torch.Tensor, goal_xy: torch.Tensor, goal
 def av_observation(scene: Scene, k: int = 2) -> torch.Tensor:
     """The feasibility networks' state (FREA's ``ego_obs``, 3 x 6 flattened): in the AV's frame, the AV and its
     ``k`` nearest vehicles as vehicle rows. Returns ``[*B, 6 (k + 1)]``."""
-    av_index = torch.full(scene.role.shape[:-1] + (1,), AV_ROW, dtype=torch.long)
+    av_index = torch.full(scene.role.shape[:-1] + (1,), AV_ROW, dtype=torch.long, device=scene.role.device)
     near, valid = nearest_rows(scene, av_index, k)  # [*B, 1, k]
     av = scene.current[..., AV_ROW, :]
     rows = torch.cat([av[..., None, :], _take_agents(scene, near[..., 0, :])], dim=-2)
@@ -154,7 +154,7 @@ def av_observation(scene: Scene, k: int = 2) -> torch.Tensor:
 
 def nearest_distance(scene: Scene) -> torch.Tensor:
     """``[*B]`` [m] centre distance from the AV to its nearest vehicle (inf if none)."""
-    av_index = torch.full(scene.role.shape[:-1] + (1,), AV_ROW, dtype=torch.long)
+    av_index = torch.full(scene.role.shape[:-1] + (1,), AV_ROW, dtype=torch.long, device=scene.role.device)
     near, valid = nearest_rows(scene, av_index, 1)
     other = _take_agents(scene, near[..., 0, 0])
     av = scene.current[..., AV_ROW, :]
@@ -172,7 +172,7 @@ def boxes_within(a: torch.Tensor, b: torch.Tensor, delta: float) -> torch.Tensor
 def av_violates(scene: Scene, delta: float, k: int = 3) -> torch.Tensor:
     """``[*B]`` bool: FREA's constraint is violated, the AV's box within ``delta`` [m] of one of its ``k``
     nearest vehicles' boxes (``HJ_Reachability.py``: ``min_dis <= min_dis_threshold``)."""
-    av_index = torch.full(scene.role.shape[:-1] + (1,), AV_ROW, dtype=torch.long)
+    av_index = torch.full(scene.role.shape[:-1] + (1,), AV_ROW, dtype=torch.long, device=scene.role.device)
     near, valid = nearest_rows(scene, av_index, k)
     others = _take_agents(scene, near[..., 0, :])  # [*B, k, F]
     av = scene.current[..., AV_ROW, :][..., None, :]
@@ -181,4 +181,5 @@ def av_violates(scene: Scene, delta: float, k: int = 3) -> torch.Tensor:
 
 def constraint(violated: torch.Tensor, unsafe: float, safe: float) -> torch.Tensor:
     """FREA's ``h``: ``unsafe`` (M = 18) where the constraint is violated, else ``safe`` (-1); float32."""
-    return torch.where(violated, torch.tensor(float(unsafe)), torch.tensor(float(safe)))
+    return torch.where(violated, torch.tensor(float(unsafe), device=violated.device),
+                       torch.tensor(float(safe), device=violated.device))

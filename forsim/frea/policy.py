@@ -27,6 +27,7 @@ from torchrl.collectors import Collector
 from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.modules.distributions import IndependentNormal
 
+from forsim.device import policy_call
 from forsim.envs.highway import GROUP
 from forsim.frea.feasibility import mlp
 from forsim.frea.observation import cbv_observation, goal_point
@@ -95,6 +96,10 @@ class FREAPolicy(nn.Module):
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
+        policy_call(self, td, GROUP, self._act)  # on the actor's device
+        return td
+
+    def _act(self, td: TensorDictBase) -> None:
         obs, mask = self.observe(td)
         slots = obs.shape[:-1]  # [n], or [E, n] on the batched world
         log_prob = torch.zeros(slots, device=obs.device)
@@ -109,4 +114,3 @@ class FREAPolicy(nn.Module):
         td.set((GROUP, "observation"), obs)
         td.set((GROUP, "raw_action"), raw * mask[..., None])
         td.set((GROUP, "action_log_prob"), log_prob * mask)
-        return td

@@ -44,6 +44,7 @@ from torchrl.objectives import ValueEstimators
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
+from forsim.device import run_device
 from forsim.envs.batched import make_closed_loop_env
 from forsim.envs.highway import GROUP
 from forsim.finetune import (
@@ -96,10 +97,11 @@ class FREATrainer(Checkpointed):
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
         a = cfg.algo
         self.mode = str(a.feasibility_mode)
-        self.feasibility = feasibility.eval().requires_grad_(False)
-        self.actor = make_actor(a.policy.hidden, float(a.policy.log_std_init))
-        self.critic = make_critic(a.policy.hidden)
-        self.loss = instantiate(a.loss)(actor_network=self.actor, critic_network=self.critic)
+        self.device = run_device(cfg)
+        self.feasibility = feasibility.eval().requires_grad_(False).to(self.device)
+        self.actor = make_actor(a.policy.hidden, float(a.policy.log_std_init)).to(self.device)
+        self.critic = make_critic(a.policy.hidden).to(self.device)
+        self.loss = instantiate(a.loss)(actor_network=self.actor, critic_network=self.critic).to(self.device)
         self.loss.make_value_estimator(ValueEstimators.GAE, gamma=float(a.gae.gamma), lmbda=float(a.gae.lmbda))
         self.opt = instantiate(a.optimizer)(self.loss.parameters())
         self.budget = frea_budget(cfg)
@@ -107,13 +109,14 @@ class FREATrainer(Checkpointed):
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda k: max(0.0, 1.0 - k / iterations))
         self.reward = FREAReward(**a.reward)
         limits = (float(a.control_limits.acceleration), float(a.control_limits.steering))
-        self.policy = FREAPolicy(self.actor, limits, float(a.goal_distance), mode="sample")
+        self.policy = FREAPolicy(self.actor, limits, float(a.goal_distance), mode="sample").to(self.device)
         self.env = make_closed_loop_env(cfg, int(self.budget["worlds"]))  # world=torch: budget.frea.torch.worlds
         self.logger: CSVLogger | None = None
 
     def greedy_policy(self) -> FREAPolicy:
         """The policy as evaluated: ``u = tanh(mean)``."""
-        return FREAPolicy(self.actor, self.policy.limits.tolist(), self.policy.goal_distance, mode="greedy").eval()
+        return FREAPolicy(self.actor, self.policy.limits.tolist(), self.policy.goal_distance,
+                          mode="greedy").to(self.device).eval()
 
     # --- checkpoints ---
 
@@ -138,7 +141,8 @@ class FREATrainer(Checkpointed):
 
     def collect(self, iteration: int) -> TensorDict:
         self.env.set_seed(collection_seed(self.cfg, iteration))
-        return collect(self.env, self.policy, int(self.budget["steps_per_iteration"]))
+        # highway-env's steps are the host's: the window goes to the device once
+        return collect(self.env, self.policy, int(self.budget["steps_per_iteration"])).to(self.device)
 
     def feasibility_values(self, scene: Scene, next_scene: Scene) -> dict[str, torch.Tensor]:
         """``V_h`` and the constraint at ``s`` and ``s'`` for each step ``[T]``."""
@@ -158,7 +162,7 @@ class FREATrainer(Checkpointed):
         parts = [self.window_rows(w) for w in windows]
         out = torch.cat([rows for rows, _ in parts])
         if len(out):  # A_r and A_h normalised over every world's rows, then FREA's switch
-            valid = torch.ones(len(out), 1, dtype=torch.bool)
+            valid = torch.ones(len(out), 1, dtype=torch.bool, device=out["advantage"].device)
             reward_adv = normalize(out["advantage"], valid)
             if self.mode == "adv":
                 feas_adv = normalize(out.pop("feasibility_advantage"), valid)
@@ -195,7 +199,7 @@ class FREATrainer(Checkpointed):
         d, d_next = obs[..., 3 * 6 + GOAL_DISTANCE], next_obs[..., 3 * 6 + GOAL_DISTANCE]
         reward = self.reward(d, d_next, present, collision, hit_av) * mask
         reached = self.reward.reached(d_next, present) & mask
-        last = torch.zeros(T, n, dtype=torch.bool)
+        last = torch.zeros(T, n, dtype=torch.bool, device=mask.device)
         last[-1] = True
         episode_done = batch["next", "done"].reshape(T, 1)
         done = nxt["done"][..., 0] | episode_done | last | reached | ~present | ~mask
@@ -223,7 +227,8 @@ class FREATrainer(Checkpointed):
     def update(self, rows: TensorDict) -> dict[str, float]:
         a = self.cfg.algo
         bs = int(a.batch_size)
-        rb = ReplayBuffer(storage=LazyTensorStorage(len(rows)), sampler=SamplerWithoutReplacement(), batch_size=bs)
+        rb = ReplayBuffer(storage=LazyTensorStorage(len(rows), device=rows["observation"].device),
+                          sampler=SamplerWithoutReplacement(), batch_size=bs)
         rb.extend(rows)
         sums: dict[str, float] = {}
         count = 0

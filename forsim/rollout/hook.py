@@ -36,7 +36,7 @@ class ForwardSimulationHook(TensorDictModuleBase):
                  valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns and group advantages ``[b, G]`` of ``b`` (state, CBV) pairs, in chunks of states."""
         if not center.shape[0]:  # nothing collected (no CBV in the window)
-            empty = torch.zeros(valid.shape, dtype=torch.float32)
+            empty = torch.zeros(valid.shape, dtype=torch.float32, device=valid.device)
             return empty, empty.clone()
         returns, advantages = [], []
         for i in range(0, center.shape[0], self.chunk):
@@ -58,8 +58,8 @@ class ForwardSimulationHook(TensorDictModuleBase):
         mask = agents["mask"] & (agents["agent_index"] >= 0)
         step, slot = mask.nonzero(as_tuple=True)
         G = agents["cand_valid"].shape[-1]
-        returns = torch.zeros(T, n, G)
-        adv = torch.zeros(T, n, G)
+        returns = agents["cand_valid"].new_zeros(T, n, G, dtype=torch.float32)
+        adv = torch.zeros_like(returns)
         if len(step):
             r, a = self.simulate(scene_of(td)[step], agents["agent_index"][step, slot],
                                  agents["candidates"][step, slot], agents["cand_valid"][step, slot])

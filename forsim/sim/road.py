@@ -89,7 +89,7 @@ class Road:
         """``[E, M, 2]`` world points at ``(lon, lat)`` [m] on lanes ``lane [E, M]`` (``lane.position``)."""
         start, direction = take_lanes(self.start, lane), take_lanes(self.direction, lane)
         normal = torch.stack((-direction[..., 1], direction[..., 0]), -1)
-        side = torch.as_tensor(lat, dtype=lon.dtype)
+        side = torch.as_tensor(lat, dtype=lon.dtype, device=lon.device)
         if self.curved:
             side = side + self.offset(lane, lon)
         return start + lon[..., None] * direction + side[..., None] * normal
