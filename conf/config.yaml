@@ -19,6 +19,8 @@ defaults:
 seed: 0
 # The name of the experiment preset (conf/experiment/, a row of the paper's tables), if one is used.
 experiment: null
+# Where the models, the forward simulation and the batched world (world=torch) run: cpu, cuda or cuda:N
+# (forsim.device; a device this machine lacks is a config error).
 device: cpu
 # Shared caches (driving logs, pre-trained weights), keyed by a hash of the config that made
 # them. Relative paths are taken from the directory the command is launched in; the
