@@ -21,8 +21,6 @@ from importlib import resources
 
 from omegaconf import DictConfig, OmegaConf
 
-from forsim.device import device_problems
-
 CONFIG_MODULE = "forsim.conf"
 CONFIG_PATH = f"pkg://{CONFIG_MODULE}"
 CONFIG_NAME = "config"
@@ -220,6 +218,28 @@ def _torch_world_problems(get) -> list[str]:
     return problems
 
 
+DEVICE_TYPES = ("cpu", "cuda")
+
+
+def device_problems(value) -> list[str]:
+    """What is wrong with ``device=value`` (empty if it names a device this machine has; ``forsim.device``). torch
+    is imported only to look for a CUDA device, so a ``device=cpu`` config is checked at once."""
+    kind, _, index = str(value).partition(":")
+    if kind not in DEVICE_TYPES or (index and not index.isdigit()):
+        return [f"device={value!r}: one of {', '.join(DEVICE_TYPES)} (or cuda:N)"]
+    if kind == "cpu":
+        return [] if not index or index == "0" else [f"device={value!r}: the CPU has no index (device=cpu)"]
+    import torch
+
+    if not torch.cuda.is_available():
+        return [f"device={value!r}: torch sees no CUDA device on this machine (torch.cuda.is_available() is "
+                f"False, torch {torch.__version__}); run with device=cpu, or install a CUDA build of torch"]
+    if index and int(index) >= torch.cuda.device_count():
+        return [f"device={value!r}: this machine has {torch.cuda.device_count()} CUDA device(s), "
+                f"cuda:0 .. cuda:{torch.cuda.device_count() - 1}"]
+    return []
+
+
 def validate(cfg: DictConfig) -> None:
     """Raise ``ConfigError`` for the first impossible value; return silently if all are sane."""
     problems: list[str] = []
@@ -303,7 +323,7 @@ def validate(cfg: DictConfig) -> None:
         problems += _frea_problems(get)
     if get("world.name") == "torch":
         problems += _torch_world_problems(get)
-    problems += device_problems(get("device") if get("device") is not None else "cpu")
+    problems += device_problems(get("device") or "cpu")
 
     if problems:
         raise ConfigError("invalid config:\n  - " + "\n  - ".join(problems)

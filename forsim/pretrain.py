@@ -38,7 +38,7 @@ from tqdm.auto import tqdm
 from forsim.cache import CorruptCacheError, cached, config_hash
 from forsim.config import CONFIG_NAME, CONFIG_PATH, register, validate
 from forsim.demos import demos_key, load_or_build_demos
-from forsim.device import run_device
+from forsim.device import module_device, run_device
 from forsim.features import featurize, to_agent
 from forsim.models.planner import Planner, along_track
 from forsim.models.predictor import Predictor, predictor_loss
@@ -226,7 +226,7 @@ def evaluate_heldout(planner: Planner, predictor: Predictor, logs: TensorDict, p
     """minADE over candidates, top-score candidate ADE, predictor ADE, each with the ADE of
     constant-velocity extrapolation of the same agents (metres, averaged over samples / agents)."""
     planner.eval(), predictor.eval()
-    device = planner.lon_accel.device
+    device = module_device(planner)
     sums = dict(min_ade=0.0, top_ade=0.0, cv_ade=0.0, pred_ade=0.0, pred_cv_ade=0.0)
     n_plan, n_pred = 0, 0
     steps = torch.arange(1, cfg_model.horizon + 1, dtype=torch.float32, device=device) * dt
@@ -328,9 +328,10 @@ def validation_loss(planner, predictor, logs, pairs, cfg_model, dt, batch_size: 
                     data: TensorDict | None = None) -> float:
     """The mean loss over ``pairs`` (``data``: their :func:`batches`, if already computed)."""
     planner.eval(), predictor.eval()
-    data = batches(logs, pairs, cfg_model).to(planner.lon_accel.device) if data is None else data
+    device = module_device(planner)
+    data = batches(logs, pairs, cfg_model).to(device) if data is None else data
     total = 0.0
-    for rows in torch.arange(len(pairs), device=planner.lon_accel.device).split(batch_size):
+    for rows in torch.arange(len(pairs), device=device).split(batch_size):
         total += losses(planner, predictor, data[rows], dt)["loss"].item() * len(rows)
     return total / len(pairs)
 

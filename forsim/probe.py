@@ -26,6 +26,7 @@ from typing import Any
 import torch
 
 from forsim.algos.common import categorical_entropy, categorical_kl, masked_log_softmax
+from forsim.device import module_device
 from forsim.models.planner import Planner
 
 log = logging.getLogger(__name__)
@@ -56,7 +57,7 @@ class ProbeSet:
         was_training = pretrained.training
         pretrained.eval()
         # The logs are the host's; the probe's queries live with the planner (cfg.device).
-        features = featurize(logs["scene"][pairs[:, 0]], pairs[:, 1], cfg.model).to(pretrained.lon_accel.device)
+        features = featurize(logs["scene"][pairs[:, 0]], pairs[:, 1], cfg.model).to(module_device(pretrained))
         out = pretrained(features)
         pretrained.train(was_training)
         query, valid = out["query"].flatten(1, 2), out["valid"].flatten(1)

@@ -46,17 +46,17 @@ def tiny_cfg(cache_dir):
 @pytest.fixture(scope="session")
 def tiny_logs(tiny_cfg):
     from forsim.demos import load_or_build_demos
-    from forsim.device import strict_placement
+    from forsim.device import StrictPlacement
 
-    with strict_placement():  # every tensor of the batched world's logs is placed on cfg.device (forsim.device)
+    with StrictPlacement():  # every tensor of the batched world's logs is placed on cfg.device (forsim.device)
         return load_or_build_demos(tiny_cfg, progress=False)
 
 
 @pytest.fixture(scope="session")
 def tiny_pretrained(tiny_cfg, tiny_logs):
-    from forsim.device import strict_placement
+    from forsim.device import StrictPlacement
     from forsim.pretrain import load_or_pretrain
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    with strict_placement():  # and every tensor of pre-training
+    with StrictPlacement():  # and every tensor of pre-training
         return load_or_pretrain(tiny_cfg, tiny_logs, progress=False)

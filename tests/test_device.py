@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from forsim.config import ConfigError, validate
-from forsim.device import UnplacedTensorError, strict_placement
+from forsim.device import StrictPlacement, UnplacedTensorError
 
 from .conftest import compose_cfg
 
@@ -40,9 +40,9 @@ def _forsim_module() -> types.ModuleType:
     return module
 
 
-def test_strict_placement_names_the_line_that_creates_a_tensor_without_a_device():
+def test_StrictPlacement_names_the_line_that_creates_a_tensor_without_a_device():
     m = _forsim_module()
-    with strict_placement():
+    with StrictPlacement():
         with pytest.raises(UnplacedTensorError, match=r"_placement_probe.py:5: torch.zeros\(...\) without device="):
             m.unplaced(3)
         assert m.placed(3, torch.ones(1)).tolist() == [0.0, 1.0, 2.0]

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 import torch
 
-from forsim.device import strict_placement
+from forsim.device import StrictPlacement
 from forsim.finetune import FineTuner, NonFiniteLossError, real_futures
 from forsim.run import run
 from forsim.scene import MAX_BRANCHES, Scene
@@ -27,7 +27,7 @@ def cfg_for(cache_dir, *overrides):
 def test_every_algo_completes_tiny_with_finite_losses_and_scalars(algo, cache_dir, tiny_pretrained, tmp_path):
     others = "others=constant_action" if algo == "grpo" else "others=stepwise"
     cfg = cfg_for(cache_dir, f"algo={algo}", others)
-    with strict_placement():  # every tensor the algo, its forward simulation and the world make is on cfg.device
+    with StrictPlacement():  # every tensor the algo, its forward simulation and the world make is on cfg.device
         out = FineTuner(cfg, tiny_pretrained, tmp_path, progress=False).run()
     assert (tmp_path / "finetune.pt").exists()
     scalars = tmp_path / "finetune" / "scalars"
@@ -110,7 +110,7 @@ def test_nan_loss_stops_naming_the_term_and_keeps_the_last_good_checkpoint(cache
 
 def test_two_runs_with_the_same_seed_give_identical_metrics(cache_dir, tiny_pretrained, tmp_path):
     cfg = cfg_for(cache_dir, "algo=ppo")
-    for name, placement in (("a", contextlib.nullcontext), ("b", strict_placement)):
+    for name, placement in (("a", contextlib.nullcontext), ("b", StrictPlacement)):
         torch.manual_seed(0)
         with placement():  # the second run also checks that fine-tuning and evaluation place every tensor
             run(cfg, tmp_path / name)

@@ -346,7 +346,7 @@ def test_feasibility_modes_choose_the_advantage_and_reward(cache_dir, tmp_path, 
 
 
 def test_tiny_frea_runs_end_to_end_and_writes_every_metric(cache_dir, tmp_path, caplog, one_thread):
-    from forsim.device import strict_placement
+    from forsim.device import StrictPlacement
     from forsim.evaluate import eval_episodes
     from forsim.metrics import metric_keys
     from forsim.rows import IDENTITY, row_of
@@ -354,7 +354,7 @@ def test_tiny_frea_runs_end_to_end_and_writes_every_metric(cache_dir, tmp_path, 
     from forsim.rundir import is_complete
 
     cfg = frea_cfg(cache_dir, "others=constant_action")
-    with caplog.at_level(logging.INFO, logger="forsim"), strict_placement():  # and every tensor on cfg.device
+    with caplog.at_level(logging.INFO, logger="forsim"), StrictPlacement():  # and every tensor on cfg.device
         out = run(cfg, tmp_path)
     assert "rollout=aligned and others=constant_action are recorded but not used" in caplog.text
     assert "demos=human and model=small are recorded but not used" in caplog.text

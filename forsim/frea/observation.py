@@ -141,11 +141,15 @@ def cbv_observation(scene: Scene, cbv: torch.Tensor, goal_xy: torch.Tensor, goal
     return torch.cat([rows, goal_row[..., None, :]], dim=-2).flatten(-2)
 
 
+def _av_index(scene: Scene) -> torch.Tensor:
+    """``[*B, 1]`` the AV's row, as the centre of :func:`nearest_rows`."""
+    return torch.full(scene.role.shape[:-1] + (1,), AV_ROW, dtype=torch.long, device=scene.role.device)
+
+
 def av_observation(scene: Scene, k: int = 2) -> torch.Tensor:
     """The feasibility networks' state (FREA's ``ego_obs``, 3 x 6 flattened): in the AV's frame, the AV and its
     ``k`` nearest vehicles as vehicle rows. Returns ``[*B, 6 (k + 1)]``."""
-    av_index = torch.full(scene.role.shape[:-1] + (1,), AV_ROW, dtype=torch.long, device=scene.role.device)
-    near, valid = nearest_rows(scene, av_index, k)  # [*B, 1, k]
+    near, valid = nearest_rows(scene, _av_index(scene), k)  # [*B, 1, k]
     av = scene.current[..., AV_ROW, :]
     rows = torch.cat([av[..., None, :], _take_agents(scene, near[..., 0, :])], dim=-2)
     ok = torch.cat([torch.ones_like(valid[..., 0, :1]), valid[..., 0, :]], dim=-1)
@@ -154,8 +158,7 @@ def av_observation(scene: Scene, k: int = 2) -> torch.Tensor:
 
 def nearest_distance(scene: Scene) -> torch.Tensor:
     """``[*B]`` [m] centre distance from the AV to its nearest vehicle (inf if none)."""
-    av_index = torch.full(scene.role.shape[:-1] + (1,), AV_ROW, dtype=torch.long, device=scene.role.device)
-    near, valid = nearest_rows(scene, av_index, 1)
+    near, valid = nearest_rows(scene, _av_index(scene), 1)
     other = _take_agents(scene, near[..., 0, 0])
     av = scene.current[..., AV_ROW, :]
     d = torch.hypot(other[..., AgentFeature.X] - av[..., AgentFeature.X],
@@ -172,8 +175,7 @@ def boxes_within(a: torch.Tensor, b: torch.Tensor, delta: float) -> torch.Tensor
 def av_violates(scene: Scene, delta: float, k: int = 3) -> torch.Tensor:
     """``[*B]`` bool: FREA's constraint is violated, the AV's box within ``delta`` [m] of one of its ``k``
     nearest vehicles' boxes (``HJ_Reachability.py``: ``min_dis <= min_dis_threshold``)."""
-    av_index = torch.full(scene.role.shape[:-1] + (1,), AV_ROW, dtype=torch.long, device=scene.role.device)
-    near, valid = nearest_rows(scene, av_index, k)
+    near, valid = nearest_rows(scene, _av_index(scene), k)
     others = _take_agents(scene, near[..., 0, :])  # [*B, k, F]
     av = scene.current[..., AV_ROW, :][..., None, :]
     return (boxes_within(av, others, delta) & valid[..., 0, :]).any(-1)
@@ -181,5 +183,4 @@ def av_violates(scene: Scene, delta: float, k: int = 3) -> torch.Tensor:
 
 def constraint(violated: torch.Tensor, unsafe: float, safe: float) -> torch.Tensor:
     """FREA's ``h``: ``unsafe`` (M = 18) where the constraint is violated, else ``safe`` (-1); float32."""
-    return torch.where(violated, torch.tensor(float(unsafe), device=violated.device),
-                       torch.tensor(float(safe), device=violated.device))
+    return torch.where(violated, float(unsafe), float(safe))
