@@ -17,12 +17,17 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
-__all__ = ["IDENTITY", "LATER_IDENTITY", "Row", "ROWS", "TABLE_NAMES", "rows_of", "presets_of", "paradigm_pairs",
-           "row_of"]
+__all__ = ["IDENTITY", "IDENTITY_KEYS", "LATER_IDENTITY", "run_identity", "Row", "ROWS", "TABLE_NAMES", "rows_of",
+           "presets_of", "paradigm_pairs", "row_of"]
 
 # The identity columns of ``metrics.csv`` (what ran), in order.
 IDENTITY = ("experiment", "algo", "rollout", "others", "demos", "env", "world", "budget", "seed")
+# Where each identity column is in a run's config.
+IDENTITY_KEYS = {"experiment": "experiment", "algo": "algo.name", "rollout": "rollout.name", "others": "others.name",
+                 "demos": "demos.name", "env": "env.name", "world": "world.name", "budget": "budget.name",
+                 "seed": "seed"}  # world: the one world=auto chose
 # Identity columns a run may predate (``metrics.csv`` without them is still usable, and complete): each is then
 # taken from the run's ``.hydra/config.yaml``, or is this value where the config predates it too (before the
 # ``demos`` group, the driving logs were the closed-loop world's own: ``demos=matched``; before the ``world``
@@ -32,6 +37,15 @@ LATER_IDENTITY = {"demos": "matched", "world": "highway_env"}
 # nuPlan logs are to CARLA. ``demos=matched`` (the closed-loop world's own drivers) is an ablation row.
 PAPER_DEMOS = "human"
 TABLE_NAMES = ("I", "II", "III")
+
+
+def run_identity(cfg: Any) -> dict[str, Any]:
+    """The identity columns of a run's ``metrics.csv`` from its config (a DictConfig), in ``IDENTITY``
+    order (None where the config lacks the key or cannot resolve it)."""
+    from omegaconf import OmegaConf  # here: this module imports nothing beyond the standard library
+
+    return {k: OmegaConf.select(cfg, IDENTITY_KEYS[k], default=None, throw_on_resolution_failure=False)
+            for k in IDENTITY}
 
 
 @dataclass(frozen=True)

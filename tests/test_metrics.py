@@ -67,7 +67,7 @@ def test_keys_directions_and_table_columns():
 
 def test_metrics_share_the_expensive_intermediates(monkeypatch):
     # The context computes the per-vehicle kinematics and the conflict times once for all metrics.
-    from forsim import metrics
+    from forsim.metrics import context as metrics
 
     calls = []
 

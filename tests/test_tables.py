@@ -286,7 +286,7 @@ def test_a_new_metric_is_one_function_and_one_entry(tmp_path, monkeypatch):
         return 100.0 * float((ctx.cbv.speed > float(ctx.section("throwaway")["speed"])).mean())
 
     entry = metrics.Metric("FAST", "down", "%", 1, "Reward", fast_share, {"I": 11})
-    monkeypatch.setattr(metrics, "REGISTRY", [*metrics.REGISTRY, entry])
+    monkeypatch.setattr(metrics.definitions, "REGISTRY", [*metrics.REGISTRY, entry])
     cfg = OmegaConf.create({"metrics": {**CFG, "throwaway": {"speed": 15.0}}, "experiment": None,
                             "algo": {"name": "il"}, "rollout": {"name": "aligned"}, "others": {"name": "stepwise"},
                             "demos": {"name": "human"}, "env": {"name": "highway"}, "budget": {"name": "tiny"},

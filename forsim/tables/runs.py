@@ -33,8 +33,8 @@ from typing import Any
 import pandas as pd
 
 from forsim.config import run_config
-from forsim.metrics import episode_columns, metric_keys, metrics_csv_columns, run_identity
-from forsim.rows import IDENTITY, LATER_IDENTITY
+from forsim.metrics import episode_columns, metric_keys, metrics_csv_columns
+from forsim.rows import IDENTITY, LATER_IDENTITY, run_identity
 
 log = logging.getLogger(__name__)
 
