@@ -4,7 +4,8 @@
 ``"eval"``: disjoint from every training seed, and the same for every row of a seed, so rows drive the
 same scenarios) with the AV rule-based and each CBV executing its highest-score candidate, and returns
 a per-tick log (10 Hz, one row per agent in the Scene per frame) so that metrics can be recomputed
-without re-running. ``evaluate_stage`` saves it as ``eval_log.csv.gz`` in the run folder, the metrics of
+without re-running. ``evaluate_stage`` saves it as ``eval_log.parquet`` in the run folder (:mod:`forsim.evallog`:
+its dtypes kept; ``read_eval_log`` reads it, or an older run's ``eval_log.csv.gz``), the metrics of
 each episode alone and their per-episode parts (``forsim.metrics.episode_metrics``) as
 ``episode_metrics.csv`` and, last, the paper's metrics (``forsim.metrics``: collisions per km, off-road
 rate, route progress, ..., the mean reward R) in ``metrics.csv``: one row, one column per metric plus the
@@ -42,15 +43,19 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
+from forsim.budget import stage_problems
 from forsim.cache import atomic_write
+from forsim.checks import check
 from forsim.demos import episode_seeds, process_workers, spawn_pool
 from forsim.device import run_device
 from forsim.envs.batched import make_closed_loop_env
 from forsim.envs.highway import GROUP
 from forsim.envs.mix import is_mix
-from forsim.metrics import compute_metrics, episode_metrics, run_identity
+from forsim.evallog import EVAL_LOG, write_eval_log
+from forsim.metrics import compute_metrics, episode_metrics
 from forsim.models.planner import Planner
 from forsim.policy import TrafficPolicy, scene_of
+from forsim.rows import run_identity
 from forsim.scene import ROLE_AV, ROLE_CBV, ROLE_PAD, AgentFeature, trim_lanes
 
 log = logging.getLogger(__name__)
@@ -279,6 +284,7 @@ def eval_episodes(cfg: Any) -> int:
     seeds, so a longer evaluation contains the shorter one's episodes."""
     from omegaconf import OmegaConf
 
+    check(stage_problems("eval", cfg.budget.eval))
     episodes = int(cfg.budget.eval.episodes)
     if OmegaConf.select(cfg, "world.name") == "torch":
         episodes = int(OmegaConf.select(cfg, "budget.eval.torch_episodes", default=episodes))
@@ -287,13 +293,11 @@ def eval_episodes(cfg: Any) -> int:
 
 def evaluate_stage(cfg: Any, planner, run_dir: Path) -> dict:
     """Stage 4: evaluate ``planner`` (the fine-tuned one, or for ``algo=il`` the pre-trained one) on the
-    evaluation seeds of ``cfg.seed``; writes ``eval_log.csv.gz``, ``episode_metrics.csv`` and, last,
+    evaluation seeds of ``cfg.seed``; writes ``eval_log.parquet``, ``episode_metrics.csv`` and, last,
     ``metrics.csv``. The env's reward is ``cfg.reward`` whatever the algo trains on (R measures it)."""
     seeds = episode_seeds("eval", int(cfg.seed), eval_episodes(cfg))
     log_df = play_evaluation(cfg, planner.eval(), seeds, workers=process_workers(cfg, len(seeds)))
-    # gzip level 1: half the time of the default 9 for a quarter more bytes (a 200-episode log: 33 s vs 66 s)
-    atomic_write(run_dir / "eval_log.csv.gz",
-                 lambda p: log_df.to_csv(p, index=False, compression={"method": "gzip", "compresslevel": 1}))
+    write_eval_log(run_dir / EVAL_LOG, log_df)
     write_episode_metrics(run_dir, log_df, cfg)
     if is_mix(cfg.env):
         write_scenario_metrics(run_dir, log_df, cfg)

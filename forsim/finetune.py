@@ -30,7 +30,6 @@ import copy
 import csv
 import logging
 import math
-import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tensordict import TensorDict
 from torch import nn
 from torchrl.collectors import Collector
@@ -49,7 +48,9 @@ from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
 from forsim.algos import Need, make_loss, make_teacher, teacher_candidate, teacher_reward
-from forsim.cache import atomic_write, config_hash
+from forsim.budget import stage_problems
+from forsim.checkpoint import Checkpointed
+from forsim.checks import check
 from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds
 from forsim.device import run_device
 from forsim.envs.batched import make_closed_loop_env
@@ -60,6 +61,7 @@ from forsim.policy import TrafficPolicy, scene_of
 from forsim.pretrain import Pretrained
 from forsim.pretrain import batch as pretrain_batch
 from forsim.probe import ProbeSet
+from forsim.recipes import algo_problems
 from forsim.rollout.hook import ForwardSimulationHook
 from forsim.scene import Scene
 
@@ -93,43 +95,6 @@ def collection_seed(cfg: DictConfig, iteration: int) -> int:
     return seed
 
 
-def run_key(cfg: DictConfig) -> str:
-    """Hash of everything that determines the fine-tuning result (a resumed run must match it)."""
-    plain = OmegaConf.to_container(cfg, resolve=True)
-    plain.pop("cache_dir", None), plain.pop("threads", None), plain.pop("workers", None)
-    return config_hash(plain)
-
-
-# --- checkpoints (shared with forsim.frea's trainer) ---------------------------------------------
-
-
-def rng_state() -> dict:
-    """The torch, numpy and python RNG states, for a checkpoint."""
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-
-
-def restore_rng(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-
-
-def read_checkpoint(path: Path, cfg: DictConfig, version: int) -> dict | None:
-    """The checkpoint at ``path`` (None if there is none), refused when unreadable or made by a run of another
-    config (its ``key`` is not :func:`run_key` of ``cfg``) or checkpoint ``version``."""
-    if not path.exists():
-        return None
-    try:
-        ckpt = torch.load(path, weights_only=False, map_location="cpu")  # load_state_dict places it
-    except Exception as err:  # noqa: BLE001
-        raise RuntimeError(f"{path} is not a readable training checkpoint ({err}); move it away to start "
-                           "this run afresh") from err
-    if ckpt.get("version") != version or ckpt.get("key") != run_key(cfg):
-        raise RuntimeError(f"{path} belongs to a run with another config: use a new run folder "
-                           "(hydra.run.dir=...) or the overrides that made it")
-    return ckpt
-
-
 def total_loss(terms: TensorDict) -> torch.Tensor:
     """The sum of a loss's ``loss_*`` terms, to back-propagate; raises :class:`NonFiniteLossError` naming the
     first term (or diagnostic) that is NaN or infinite."""
@@ -140,26 +105,6 @@ def total_loss(terms: TensorDict) -> torch.Tensor:
         if key.startswith("loss_"):
             total = total + value
     return total
-
-
-class Checkpointed:
-    """A trainer in ``self.run_dir`` for ``self.cfg`` whose ``state(iteration, metrics)`` is written to
-    ``<run_dir>/<checkpoint_name>`` after every iteration and read back by ``read`` to resume."""
-
-    checkpoint_name: str
-    checkpoint_version: int
-
-    @property
-    def checkpoint_path(self) -> Path:
-        return self.run_dir / self.checkpoint_name
-
-    def save(self, iteration: int, metrics: dict) -> None:
-        state = self.state(iteration, metrics)
-        atomic_write(self.checkpoint_path, lambda p: torch.save(state, p))
-
-    def read(self) -> dict | None:
-        """The run folder's checkpoint (:func:`read_checkpoint`), None if there is none."""
-        return read_checkpoint(self.checkpoint_path, self.cfg, self.checkpoint_version)
 
 
 def truncate_scalars(run_dir: Path, iteration: int) -> None:
@@ -225,6 +170,7 @@ class FineTuner(Checkpointed):
     checkpoint_name, checkpoint_version = CHECKPOINT, CHECKPOINT_VERSION
 
     def __init__(self, cfg: DictConfig, pre: Pretrained, run_dir: Path, progress: bool = True) -> None:
+        check(stage_problems("finetune", cfg.budget.finetune) + algo_problems(cfg.algo))
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
         a, m = cfg.algo, cfg.model
         self.dt, self.device = float(cfg.env.dt), run_device(cfg)
@@ -258,33 +204,14 @@ class FineTuner(Checkpointed):
         self.policy = TrafficPolicy(self.old_planner, m, mode=a.get("act", "greedy"))
         self.logger: CSVLogger | None = None
 
-    # --- checkpoints ---
+    # --- checkpoints (forsim.checkpoint) ---
 
-    def state(self, iteration: int, metrics: dict) -> dict:
-        value_net = getattr(self.loss, "value_net", None)
-        return {
-            "version": CHECKPOINT_VERSION, "key": run_key(self.cfg), "iteration": iteration,
-            "iterations": int(self.cfg.budget.finetune.iterations), "metrics": metrics,
-            "planner": self.planner.state_dict(), "predictor": self.predictor.state_dict(),
-            "value_net": value_net.state_dict() if value_net is not None else None,
-            "opt": self.opt.state_dict(), "pred_opt": self.pred_opt.state_dict() if self.pred_opt else None,
-            "rng": rng_state(),
-        }
+    def checkpointed(self) -> dict:
+        return {"planner": self.planner, "predictor": self.predictor,
+                "value_net": getattr(self.loss, "value_net", None), "opt": self.opt, "pred_opt": self.pred_opt}
 
-    def load(self) -> dict | None:
-        """Restore the last complete iteration from the run folder, if there is one."""
-        ckpt = self.read()
-        if ckpt is None:
-            return None
-        self.planner.load_state_dict(ckpt["planner"])
-        self.predictor.load_state_dict(ckpt["predictor"])
-        if ckpt["value_net"] is not None:
-            self.loss.value_net.load_state_dict(ckpt["value_net"])
-        self.opt.load_state_dict(ckpt["opt"])
-        if self.pred_opt is not None and ckpt["pred_opt"] is not None:
-            self.pred_opt.load_state_dict(ckpt["pred_opt"])
-        restore_rng(ckpt["rng"])
-        return ckpt
+    def checkpoint_extras(self) -> dict:
+        return {"iterations": int(self.cfg.budget.finetune.iterations)}
 
     # --- one iteration ---
 

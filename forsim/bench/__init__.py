@@ -1,6 +1,7 @@
-"""The benchmarks, ``python -m forsim.bench {env,planner,forward} [options]`` (:mod:`forsim.bench.__main__`).
+"""The benchmarks, ``python -m forsim.bench {env,planner,forward,world,parity,evallog} [options]``
+(:mod:`forsim.bench.__main__`).
 
-One module per benchmark (``env``, ``planner``, ``forward``), each with ``HELP``, ``add_arguments(parser)``
-and ``run(args)``; ``common`` holds what they share. The modules import only ``common`` and library code,
-never each other.
+One module per benchmark (``env``, ``planner``, ``forward``, ``world``, ``parity``, ``evallog``), each with
+``HELP``, ``add_arguments(parser)`` and ``run(args)``; ``common`` holds what they share. The modules import only
+``common`` and library code, never each other.
 """

@@ -11,10 +11,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from forsim.bench import env, forward, parity, planner, world
+from forsim.bench import env, evallog, forward, parity, planner, world
 
 # name -> benchmark module
-COMMANDS = {"planner": planner, "env": env, "forward": forward, "world": world, "parity": parity}
+COMMANDS = {"planner": planner, "env": env, "forward": forward, "world": world, "parity": parity, "evallog": evallog}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -44,24 +44,20 @@ from torchrl.objectives import ValueEstimators
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
+from forsim.checkpoint import Checkpointed
+from forsim.checks import check
 from forsim.device import run_device
 from forsim.envs.batched import make_closed_loop_env
 from forsim.envs.highway import GROUP
-from forsim.finetune import (
-    Checkpointed,
-    collection_seed,
-    restore_rng,
-    rng_state,
-    run_key,
-    total_loss,
-    truncate_scalars,
-)
+from forsim.finetune import collection_seed, total_loss, truncate_scalars
+from forsim.frea.checks import frea_problems
 from forsim.frea.feasibility import FeasibilityModel, frea_budget
 from forsim.frea.observation import AV_ROW, av_observation, av_violates, boxes_within, cbv_observation, goal_point
 from forsim.frea.policy import FREAPolicy, collect, make_actor, make_critic
 from forsim.frea.reward import FREAReward
 from forsim.frea.switch import feasibility_advantage, normalize, shaped_reward, switched_advantage
 from forsim.policy import scene_of
+from forsim.recipes import algo_problems as recipe_algo_problems
 from forsim.scene import Scene
 
 log = logging.getLogger(__name__)
@@ -94,6 +90,7 @@ class FREATrainer(Checkpointed):
     checkpoint_name, checkpoint_version = CHECKPOINT, CHECKPOINT_VERSION
 
     def __init__(self, cfg: DictConfig, feasibility: FeasibilityModel, run_dir: Path, progress: bool = True):
+        check(frea_problems(cfg) + recipe_algo_problems(cfg.algo))
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
         a = cfg.algo
         self.mode = str(a.feasibility_mode)
@@ -118,24 +115,10 @@ class FREATrainer(Checkpointed):
         return FREAPolicy(self.actor, self.policy.limits.tolist(), self.policy.goal_distance,
                           mode="greedy").to(self.device).eval()
 
-    # --- checkpoints ---
+    # --- checkpoints (forsim.checkpoint) ---
 
-    def state(self, iteration: int, metrics: dict) -> dict:
-        return {"version": CHECKPOINT_VERSION, "key": run_key(self.cfg), "iteration": iteration, "metrics": metrics,
-                "actor": self.actor.state_dict(), "critic": self.critic.state_dict(), "opt": self.opt.state_dict(),
-                "sched": self.sched.state_dict(), "rng": rng_state()}
-
-    def load(self) -> dict | None:
-        """Restore the last complete iteration from the run folder, if there is one."""
-        ckpt = self.read()
-        if ckpt is None:
-            return None
-        self.actor.load_state_dict(ckpt["actor"])
-        self.critic.load_state_dict(ckpt["critic"])
-        self.opt.load_state_dict(ckpt["opt"])
-        self.sched.load_state_dict(ckpt["sched"])
-        restore_rng(ckpt["rng"])
-        return ckpt
+    def checkpointed(self) -> dict:
+        return {"actor": self.actor, "critic": self.critic, "opt": self.opt, "sched": self.sched}
 
     # --- one iteration ---
 
