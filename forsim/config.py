@@ -8,18 +8,26 @@ that Hydra's schema-free YAML cannot express.
   (:mod:`forsim.rows`). This module is the one place that reads YAML files.
 - :func:`compose` is the composed run config for benchmarks, figures, tables and tests.
 - :func:`validate`: Hydra already rejects an unknown group choice (listing the valid ones) and an
-  unknown key. What is left is values that compose but make no sense; each is reported with the key
-  that holds it and what to do, before any work starts.
+  unknown key. What is left is values that compose but make no sense, and keys a component reads that the
+  config lacks; each is reported with the key that holds it and what to do, all in one
+  :class:`~forsim.checks.ConfigError`, before any work starts. Each group's rules live beside the component
+  that reads the group, whose constructor applies them too (:mod:`forsim.checks`); this module keeps only the
+  rules across groups and those of the root's own keys.
 """
 
 from __future__ import annotations
 
+import copy
+import functools
 import math
 import os
 from collections.abc import Sequence
 from importlib import resources
 
 from omegaconf import DictConfig, OmegaConf
+
+from forsim.checks import MISSING, ConfigError, Rules, check, lookup
+from forsim.plain import to_plain  # noqa: F401 - moved to forsim.plain (a leaf module); kept for old importers
 
 CONFIG_MODULE = "forsim.conf"
 CONFIG_PATH = f"pkg://{CONFIG_MODULE}"
@@ -85,7 +93,24 @@ def register() -> None:
 
 def compose(overrides: Sequence[str] = (), return_hydra_config: bool = False) -> DictConfig:
     """The run config ``python -m forsim.run <overrides>`` would get (not validated: call
-    :func:`validate`). ``return_hydra_config`` keeps the ``hydra`` node (e.g. a sweep's params)."""
+    :func:`validate`). ``return_hydra_config`` keeps the ``hydra`` node (e.g. a sweep's params).
+
+    Each call returns a config of its own (a copy: the caller may change it). The run configs are remembered per
+    ``overrides`` for the process: Hydra reads and merges some twenty YAML files per composition (about 0.2 s),
+    and tables, figures, benchmarks and tests compose the same configs again and again; the config files do not
+    change while a process runs, and interpolations (``${oc.env:FORSIM_CACHE,...}``) stay unresolved in the copy.
+    The ``hydra`` node holds the process's runtime (its working directory), so those are composed afresh."""
+    if return_hydra_config:
+        return _hydra_compose(tuple(overrides), True)
+    return copy.deepcopy(_remembered_compose(tuple(overrides)))
+
+
+@functools.lru_cache(maxsize=256)
+def _remembered_compose(overrides: tuple[str, ...]) -> DictConfig:
+    return _hydra_compose(overrides, False)
+
+
+def _hydra_compose(overrides: tuple[str, ...], return_hydra_config: bool) -> DictConfig:
     from hydra import compose as hydra_compose
     from hydra import initialize_config_module
 
@@ -120,15 +145,6 @@ def run_overrides(run_dir) -> list[str]:
     return [str(x) for x in OmegaConf.load(path)]
 
 
-def to_plain(cfg) -> dict:
-    """A (nested) mapping or OmegaConf config as a plain, resolved dict."""
-    return OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
-
-
-class ConfigError(ValueError):
-    """An impossible value in the composed config; the message names the key and the fix."""
-
-
 def config_groups() -> list[str]:
     """Every config group a ``+group=choice`` override may add: the folders of ``conf/`` (Hydra's own
     groups included, under ``hydra/``) and the registered ``sweep`` group."""
@@ -156,68 +172,6 @@ def _multiple_of(value: float, step: float) -> bool:
     return math.isclose(ratio, round(ratio), rel_tol=0.0, abs_tol=1e-6) and round(ratio) >= 1
 
 
-def _frea_problems(get) -> list[str]:
-    """``algo=frea``'s values that compose but make no sense (``conf/algo/frea.yaml``, ``conf/feasibility/``,
-    ``budget.frea``)."""
-    from forsim.frea.switch import FEASIBILITY_MODES
-
-    problems = []
-    mode = get("algo.feasibility_mode")
-    if mode not in FEASIBILITY_MODES:
-        problems.append(f"algo.feasibility_mode={mode!r}: one of {', '.join(FEASIBILITY_MODES)}")
-    for key in ("algo.control_limits.acceleration", "algo.control_limits.steering", "algo.goal_distance",
-                "algo.shaping_scale", "algo.reward.goal_radius", "algo.feasibility.delta", "algo.feasibility.radius"):
-        value = get(key)
-        if not isinstance(value, int | float) or not value > 0:
-            problems.append(f"{key}={value!r} must be > 0")
-    counts = ("iterations", "steps_per_iteration", "feasibility.steps", "feasibility.updates")
-    on_torch = [f"budget.frea.torch.{k}" for k in (*counts, "worlds")]  # the world=torch values, where set
-    for key in (*(f"budget.frea.{k}" for k in counts), "algo.feasibility.batch_size",
-                *(k for k in on_torch if get(k) is not None)):
-        value = get(key)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            problems.append(f"{key}={value!r} must be a whole number (>= 1)")
-    worlds, steps = get("budget.frea.torch.worlds"), get("budget.frea.torch.steps_per_iteration")
-    steps = get("budget.frea.steps_per_iteration") if steps is None else steps
-    if isinstance(worlds, int) and worlds >= 1 and isinstance(steps, int) and steps % worlds:
-        problems.append(f"budget.frea.torch.steps_per_iteration={steps} is not a multiple of "
-                        f"budget.frea.torch.worlds={worlds}: on world=torch the worlds collect the same number each")
-    for key, closed in (("algo.feasibility.expectile", False), ("algo.feasibility.tau", True),
-                        ("algo.feasibility.gamma", False), ("algo.gae.gamma", True), ("algo.gae.lmbda", True)):
-        value = get(key)
-        if not isinstance(value, int | float) or not (0.0 < value <= 1.0 if closed else 0.0 < value < 1.0):
-            problems.append(f"{key}={value!r} must be in (0, 1{']' if closed else ')'}")
-    unsafe, safe = get("algo.feasibility.unsafe"), get("algo.feasibility.safe")
-    if not (isinstance(unsafe, int | float) and isinstance(safe, int | float) and safe <= 0 < unsafe):
-        problems.append(f"algo.feasibility.unsafe={unsafe!r} and safe={safe!r}: the constraint h must be > 0 where "
-                        "violated and <= 0 elsewhere (the LFR is V_h <= 0)")
-    return problems
-
-
-def _torch_world_problems(get) -> list[str]:
-    """``world=torch``: a scenario it models, a positive batch, a known dtype."""
-    from forsim.envs.coverage import COVERED
-    from forsim.envs.coverage import DTYPE_NAMES as DTYPES
-
-    problems = []
-    scenario = get("env.name")
-    if scenario not in COVERED:
-        problems.append(f"world=torch models env={'|'.join(COVERED)}, not env={scenario} (its lanes or junction rules "
-                        "stay with highway-env): use world=highway_env with it")
-    batch = get("world.batch")
-    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
-        problems.append(f"world.batch={batch!r} must be a whole number >= 1 (worlds stepped at once)")
-    if get("world.dtype") not in DTYPES:
-        problems.append(f"world.dtype={get('world.dtype')!r}: one of {sorted(DTYPES)}")
-    worlds, steps = get("budget.finetune.torch_worlds"), get("budget.finetune.steps_per_iteration")
-    if worlds is not None and (isinstance(worlds, bool) or not isinstance(worlds, int) or worlds < 1):
-        problems.append(f"budget.finetune.torch_worlds={worlds!r} must be a whole number >= 1")
-    elif isinstance(worlds, int) and isinstance(steps, int) and steps % worlds:
-        problems.append(f"budget.finetune.steps_per_iteration={steps} is not a multiple of "
-                        f"budget.finetune.torch_worlds={worlds}: each world collects the same number of steps")
-    return problems
-
-
 DEVICE_TYPES = ("cpu", "cuda")
 
 
@@ -240,91 +194,91 @@ def device_problems(value) -> list[str]:
     return []
 
 
-def validate(cfg: DictConfig) -> None:
-    """Raise ``ConfigError`` for the first impossible value; return silently if all are sane."""
-    problems: list[str] = []
-
-    def get(key: str):
-        return OmegaConf.select(cfg, key, default=None)
-
-    def positive(key: str, integer: bool = False) -> None:
-        value = get(key)
-        if value is None:
-            return
-        if integer and (isinstance(value, bool) or not isinstance(value, int)):
-            problems.append(f"{key}={value!r} must be a whole number (>= 1)")
-        elif not value > 0:
-            problems.append(f"{key}={value!r} must be > 0")
-
-    for key in ("env.dt", "env.decision_period", "env.duration", "env.cbv_radius", "env.cbv_release_radius",
-                "env.scene.lane_spacing", "env.scene.crop_back", "env.scene.crop_ahead",
-                "model.lane_spacing", "model.ref_spacing"):
-        positive(key)
-    for key in ("env.n_cbv", "env.scene.max_agents", "env.scene.history", "env.scene.max_lanes",
-                "model.d_model", "model.n_heads", "model.encoder_layers", "model.decoder_layers",
-                "model.n_ref", "model.n_lon", "model.horizon", "model.n_neighbors", "model.n_lanes",
-                "model.lane_points", "model.ref_points", "model.history_frames", "model.ffn_ratio",
-                "model.predictor.d_model", "model.predictor.n_heads", "model.predictor.encoder_layers",
-                "model.predictor.ffn_ratio",
-                "budget.demos.episodes", "budget.pretrain.epochs", "budget.pretrain.batch_size",
-                "budget.finetune.iterations", "budget.finetune.steps_per_iteration", "budget.probe.episodes",
-                "budget.probe.states", "algo.epochs", "algo.batch_size", "budget.eval.episodes",
-                "budget.eval.torch_episodes", "workers"):
-        positive(key, integer=True)
-    for key in ("budget.demos.duration", "budget.eval.duration", "budget.probe.duration"):
-        positive(key)
-
-    seed = get("seed")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        problems.append(f"seed={seed!r} must be a whole number >= 0 (it picks the episode seeds of logs, "
-                        "collection and evaluation)")
-    checkpoint = get("pretrain_checkpoint")
-    if checkpoint is not None:
+def root_problems(cfg: DictConfig) -> list[str]:
+    """The root config's own keys (``conf/config.yaml``; no group's): ``seed``, ``workers``, ``pretrain_checkpoint``
+    and ``device`` (:func:`device_problems`)."""
+    r = Rules(cfg)
+    r.whole("seed", minimum=0, why="it picks the episode seeds of logs, collection and evaluation")
+    r.whole("workers", nullable=True)
+    checkpoint = r.get("pretrain_checkpoint", nullable=True)
+    if checkpoint:
         path = os.path.abspath(os.path.expanduser(str(checkpoint)))
         if not os.path.isfile(path):
-            problems.append(f"pretrain_checkpoint={checkpoint}: no such file ({path}); give the path of a "
-                            "python -m forsim.pretrain checkpoint, or leave it null to pre-train")
+            r.add(f"pretrain_checkpoint={checkpoint}: no such file ({path}); give the path of a "
+                  "python -m forsim.pretrain checkpoint, or leave it null to pre-train")
         elif not os.access(path, os.R_OK):
-            problems.append(f"pretrain_checkpoint={checkpoint}: the file is not readable (permissions)")
+            r.add(f"pretrain_checkpoint={checkpoint}: the file is not readable (permissions)")
+    device = r.get("device", optional=True)
+    return r.problems + device_problems("cpu" if device is MISSING or device is None else device)
 
-    dt = get("env.dt")
-    if isinstance(dt, int | float) and dt > 0:
-        for key in ("env.decision_period", "rollout.replan_period"):
-            value = get(key)
-            if isinstance(value, int | float) and value > 0 and not _multiple_of(value, dt):
-                problems.append(f"{key}={value} is not a multiple of env.dt={dt} (use e.g. {key}={5 * dt:g})")
 
-    if get("env.mix") is not None:
-        from forsim.envs.mix import mix_problems
+def group_problems(cfg: DictConfig) -> list[str]:
+    """Every config group's own rules, each kept beside the component that reads the group (and that its
+    constructor applies too): ``model`` (:mod:`forsim.models.checks`), ``env`` and ``world``
+    (:mod:`forsim.envs.checks`), ``reward`` and an algo's ``step_reward`` (:mod:`forsim.reward_checks`), ``budget``
+    (:mod:`forsim.budget`), ``algo`` (:mod:`forsim.recipes`; ``algo.recipe: frea``'s keys and ``budget.frea``:
+    :mod:`forsim.frea.checks`)."""
+    from forsim.budget import budget_problems
+    from forsim.envs.checks import env_problems, world_problems
+    from forsim.models.checks import model_problems
+    from forsim.recipes import algo_problems
+    from forsim.reward_checks import reward_problems
 
-        problems += mix_problems(cfg.env)
-    radius, release = get("env.cbv_radius"), get("env.cbv_release_radius")
-    if isinstance(radius, int | float) and isinstance(release, int | float) and release < radius:
-        problems.append(f"env.cbv_release_radius={release} is below env.cbv_radius={radius}: "
-                        "a CBV would be released as soon as it is chosen")
-    frames, history = get("model.history_frames"), get("env.scene.history")
-    if isinstance(frames, int) and isinstance(history, int) and frames > history:
-        problems.append(f"model.history_frames={frames} exceeds env.scene.history={history}: the scenes keep "
-                        f"{history} frames per agent (lower model.history_frames or raise env.scene.history)")
-    for prefix in ("model", "model.predictor"):
-        d_model, heads = get(f"{prefix}.d_model"), get(f"{prefix}.n_heads")
-        if isinstance(d_model, int) and isinstance(heads, int) and heads > 0 and d_model % heads:
-            problems.append(f"{prefix}.d_model={d_model} is not divisible by {prefix}.n_heads={heads}")
-    if get("model.n_ref") is not None and get("model.n_ref") > 3:
-        problems.append(f"model.n_ref={get('model.n_ref')}: reference lines are the current, left and "
-                        "right lanes, so at most 3")
-    frac = get("budget.pretrain.val_fraction")
-    if frac is not None and not 0.0 < frac < 1.0:
-        problems.append(f"budget.pretrain.val_fraction={frac} must be in (0, 1)")
-    gamma = get("reward.gamma")
-    if gamma is not None and not 0.0 < gamma <= 1.0:
-        problems.append(f"reward.gamma={gamma} must be in (0, 1]")
-    if get("algo.feasibility_mode") is not None:
-        problems += _frea_problems(get)
-    if get("world.name") == "torch":
-        problems += _torch_world_problems(get)
-    problems += device_problems(get("device") or "cpu")
+    problems = (model_problems(lookup(cfg, "model")) + env_problems(lookup(cfg, "env"))
+                + world_problems(lookup(cfg, "world")) + budget_problems(lookup(cfg, "budget"))
+                + algo_problems(lookup(cfg, "algo")) + reward_problems(lookup(cfg, "reward")))
+    step_reward = lookup(cfg, "algo.step_reward")
+    if step_reward is not MISSING and step_reward is not None:  # ppo, reinforce, rtr, rs: the real step's reward
+        problems += reward_problems(step_reward, "algo.step_reward")
+    if lookup(cfg, "algo.recipe") == "frea":
+        from forsim.frea.checks import frea_problems
 
-    if problems:
-        raise ConfigError("invalid config:\n  - " + "\n  - ".join(problems)
-                          + "\nFix the value on the command line (key=value) or in its config file.")
+        problems += frea_problems(cfg)
+    return problems
+
+
+def cross_problems(cfg: DictConfig) -> list[str]:
+    """The rules that tie groups together: the decision period and the virtual step are multiples of the time
+    step (``env.decision_period``, ``rollout.replan_period`` vs ``env.dt``), the encoders read no more history than
+    the scenes keep (``model.history_frames`` vs ``env.scene.history``), and the batched world models the scenario
+    and splits the fine-tuning's steps evenly (``world=torch`` vs ``env.name``, ``budget.finetune``)."""
+    r = Rules(cfg)
+    dt = lookup(cfg, "env.dt")
+    replan = r.positive("rollout.replan_period")
+    if _number(dt) and dt > 0:
+        for key, value in (("env.decision_period", lookup(cfg, "env.decision_period")),
+                           ("rollout.replan_period", replan)):
+            if _number(value) and value > 0 and not _multiple_of(value, dt):
+                r.add(f"{key}={value} is not a multiple of env.dt={dt} (use e.g. {key}={5 * dt:g})")
+    frames, history = lookup(cfg, "model.history_frames"), lookup(cfg, "env.scene.history")
+    if _whole(frames) and _whole(history) and frames > history:
+        r.add(f"model.history_frames={frames} exceeds env.scene.history={history}: the scenes keep "
+              f"{history} frames per agent (lower model.history_frames or raise env.scene.history)")
+    if lookup(cfg, "world.name") == "torch":
+        from forsim.envs.coverage import COVERED
+
+        scenario = lookup(cfg, "env.name")
+        if scenario not in COVERED:
+            r.add(f"world=torch models env={'|'.join(COVERED)}, not env={scenario} (its lanes or junction rules "
+                  "stay with highway-env): use world=highway_env with it")
+        worlds, steps = lookup(cfg, "budget.finetune.torch_worlds"), lookup(cfg, "budget.finetune.steps_per_iteration")
+        if _whole(worlds) and _whole(steps) and steps % worlds:
+            r.add(f"budget.finetune.steps_per_iteration={steps} is not a multiple of "
+                  f"budget.finetune.torch_worlds={worlds}: each world collects the same number of steps")
+    return r.problems
+
+
+def _number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _whole(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+
+
+def validate(cfg: DictConfig) -> None:
+    """Raise one ``ConfigError`` listing every impossible value (each group's own rules, :func:`group_problems`;
+    the rules across groups, :func:`cross_problems`; the root's keys, :func:`root_problems`); return silently if
+    all are sane. A key a rule reads that the config lacks is a problem too. Imports no torch (``device=cpu``)."""
+    problems = group_problems(cfg) + cross_problems(cfg) + root_problems(cfg)
+    check(list(dict.fromkeys(problems)))

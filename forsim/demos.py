@@ -42,10 +42,12 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
+from forsim.budget import stage_problems
 from forsim.cache import CorruptCacheError, cached, config_hash
-from forsim.config import to_plain
+from forsim.checks import check
 from forsim.envs.mix import make_world, scene_shape
 from forsim.envs.world import World
+from forsim.plain import to_plain
 from forsim.scene import MAX_BRANCHES, N_AGENT_FEATURES, ROUTE_LANES, Scene
 
 log = logging.getLogger(__name__)
@@ -377,6 +379,7 @@ def load_or_build_demos(cfg: Any, progress: bool = True) -> TensorDict:
     """The driving logs for ``cfg`` (``env``, ``demos``, ``budget.demos``, ``model.horizon``, ``seed``), from
     ``<cache_dir>/demos/<hash>.pt`` if a good file is there, else built (training seeds of
     ``episode_seeds("train", cfg.seed, episodes)``) and cached."""
+    check(stage_problems("demos", cfg.budget.demos))
     key = demos_key(cfg)
     demos = key["demos"]
 

@@ -35,7 +35,9 @@ from tensordict import TensorDict
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
+from forsim.budget import stage_problems
 from forsim.cache import CorruptCacheError, cached, config_hash
+from forsim.checks import check
 from forsim.config import CONFIG_NAME, CONFIG_PATH, register, validate
 from forsim.demos import demos_key, load_or_build_demos
 from forsim.device import module_device, run_device
@@ -264,6 +266,7 @@ def evaluate_heldout(planner: Planner, predictor: Predictor, logs: TensorDict, p
 def train(cfg: DictConfig, logs: TensorDict, log_dir: Path | None = None, progress: bool = True) -> Pretrained:
     """Pre-train a planner and a predictor on ``logs`` (host tensors) on ``cfg.device``; deterministic for
     ``cfg.seed`` on one kind of device (the initial weights and the sample order are drawn on the host)."""
+    check(stage_problems("pretrain", cfg.budget.pretrain))
     torch.manual_seed(cfg.seed)
     m, p, dt, device = cfg.model, cfg.budget.pretrain, float(cfg.env.dt), run_device(cfg)
     planner, predictor = Planner.from_cfg(m, dt=dt).to(device), Predictor.from_cfg(m, dt=dt).to(device)

@@ -26,6 +26,8 @@ from typing import Any
 import torch
 
 from forsim.algos.common import categorical_entropy, categorical_kl, masked_log_softmax
+from forsim.budget import stage_problems
+from forsim.checks import check
 from forsim.device import module_device
 from forsim.models.planner import Planner
 
@@ -49,6 +51,7 @@ class ProbeSet:
         from forsim.pretrain import make_samples
 
         p = cfg.budget.probe
+        check(stage_problems("probe", p))
         seeds = episode_seeds("probe", int(cfg.seed), int(p.episodes))
         logs = world_logs(cfg, seeds, float(p.duration), progress=False)  # the real domain's own drivers
         pairs = make_samples(logs, 1, radius=float(cfg.budget.pretrain.radius))

@@ -1,7 +1,8 @@
 """Stepwise reward model, discounted returns and group-relative advantages (paper Sec. III-D).
 
 The dense reward is RIFT's ``DenseRewardModel`` (docs/reference.md) evaluated per frame of a rollout;
-the sparse one is its infraction penalty. Both serve the virtual rollouts (forward simulation) and
+the sparse one is its infraction penalty (:class:`DenseRewardModel`, :class:`SparseRewardModel`: a reward
+config's ``_target_`` picks one). Both serve the virtual rollouts (forward simulation) and
 the executed real transitions (``TrafficEnv``'s per-slot reward), so there is one implementation.
 
 Lateral offset d and heading offset theta are measured to the closest lane (highway-env's
@@ -12,11 +13,15 @@ is that lane's speed limit (CARLA's RIFT used a fixed 20 m/s; highway-env roads 
 
 from __future__ import annotations
 
+import abc
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import torch
 
+from forsim.checks import check
+from forsim.reward_checks import reward_problems
 from forsim.scene import AgentFeature as AF
 from forsim.scene import wrap_to_pi
 
@@ -118,37 +123,60 @@ def kinematics_from_states(states: torch.Tensor, dt: float) -> tuple[torch.Tenso
     return speed, acc, yaw_acc
 
 
-class RewardModel:
-    """The configured reward (``reward=dense`` or ``reward=sparse``), built by
-    ``hydra.utils.instantiate(cfg.reward)``.
+class RewardModel(abc.ABC):
+    """The configured reward, built by ``hydra.utils.instantiate(cfg.reward)``: the subclass that the config's
+    ``_target_`` names (``reward=dense``: :class:`DenseRewardModel`, ``reward=sparse``: :class:`SparseRewardModel`),
+    each with its own weights and terms.
 
     ``step_reward`` gives the per-frame reward ``[..., T]`` and ``returns`` the discounted return
-    that stops after the first collision.
+    that stops after the first collision. ``name`` is the config's (``reward.name``: it labels the closed-loop
+    scalars), the class's name where it is built directly. A subclass declares ``weight_names`` (the keys of its
+    weights, checked by :func:`forsim.reward_checks.reward_problems`) and ``terms``.
     """
 
-    def __init__(self, name: str, gamma: float = 0.98, **weights: float) -> None:
-        if name not in ("dense", "sparse"):
-            raise ValueError(f"reward.name={name!r}: expected 'dense' or 'sparse'")
-        self.name, self.gamma = name, float(gamma)
-        if name == "dense":
-            self.weights = DenseWeights(**weights)
-        else:
-            unknown = set(weights) - {"collision", "offroad"}
-            if unknown:
-                raise ValueError(f"reward=sparse has no weights {sorted(unknown)}; it takes collision, offroad")
-            self.weights = {"collision": weights.get("collision", -15.0), "offroad": weights.get("offroad", -15.0)}
+    weight_names: tuple[str, ...] = ()
 
+    def __init__(self, name: str | None = None, gamma: float = 0.98, **weights: float) -> None:
+        check(reward_problems({"gamma": gamma, **weights}, weights=self.weight_names,
+                              model=f"{type(self).__name__} (reward={name})" if name else type(self).__name__))
+        self.name, self.gamma = name or type(self).__name__, float(gamma)
+
+    @abc.abstractmethod
     def terms(self, speed, acc, yaw_acc, d, theta, v_max, collision, offroad) -> dict[str, torch.Tensor]:
-        """Each reward term ``[...]`` (see ``dense_terms``); the sparse model ignores the kinematics."""
-        if self.name == "dense":
-            return dense_terms(speed, acc, yaw_acc, d, theta, v_max, collision, offroad, self.weights)
-        return sparse_terms(collision, offroad, self.weights["collision"], self.weights["offroad"])
+        """Each reward term ``[...]`` (see ``dense_terms``)."""
 
     def step_reward(self, speed, acc, yaw_acc, d, theta, v_max, collision, offroad) -> torch.Tensor:
         return sum(self.terms(speed, acc, yaw_acc, d, theta, v_max, collision, offroad).values())
 
     def returns(self, reward: torch.Tensor, collision: torch.Tensor) -> torch.Tensor:
         return discounted_return(reward, collision, self.gamma)
+
+
+class DenseRewardModel(RewardModel):
+    """RIFT's stepwise dense reward (``conf/reward/dense.yaml``): :func:`dense_terms` with :class:`DenseWeights`."""
+
+    weight_names = tuple(f.name for f in dataclasses.fields(DenseWeights))
+
+    def __init__(self, name: str | None = None, gamma: float = 0.98, **weights: float) -> None:
+        super().__init__(name, gamma, **weights)
+        self.weights = DenseWeights(**weights)
+
+    def terms(self, speed, acc, yaw_acc, d, theta, v_max, collision, offroad) -> dict[str, torch.Tensor]:
+        return dense_terms(speed, acc, yaw_acc, d, theta, v_max, collision, offroad, self.weights)
+
+
+class SparseRewardModel(RewardModel):
+    """RIFT's sparse infraction reward (``conf/reward/sparse.yaml``): :func:`sparse_terms`; it ignores the
+    kinematics and the lane terms."""
+
+    weight_names = ("collision", "offroad")
+
+    def __init__(self, name: str | None = None, gamma: float = 0.98, **weights: float) -> None:
+        super().__init__(name, gamma, **weights)
+        self.weights = {"collision": weights.get("collision", -15.0), "offroad": weights.get("offroad", -15.0)}
+
+    def terms(self, speed, acc, yaw_acc, d, theta, v_max, collision, offroad) -> dict[str, torch.Tensor]:
+        return sparse_terms(collision, offroad, self.weights["collision"], self.weights["offroad"])
 
 
 def transition_reward(model: RewardModel, scene, states: torch.Tensor, collision: torch.Tensor,

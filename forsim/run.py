@@ -8,8 +8,9 @@ The recipe of one experiment (:func:`run`), in the order of the paper's pipeline
     evaluation = evaluate_stage(cfg, tuned.planner, run_dir)   # metrics.csv
     plot_training_curves(run_dir)                 # figures, after the stages
 
-``algo=frea`` has stages of its own instead of the first three (:mod:`forsim.frea`: feasibility, then PPO
-from scratch), then the same evaluation.
+That is ``algo.recipe: finetune``; an algo of ``algo.recipe: frea`` (``algo=frea``, :mod:`forsim.recipes`) has
+stages of its own instead of the first three (:mod:`forsim.frea`: feasibility, then PPO from scratch), then the
+same evaluation.
 
 :func:`main` first checks the config (a bad value or an added key exits with code 2 before anything is
 written), then holds the run folder (:mod:`forsim.rundir`: one process per folder, the recorded config
@@ -75,8 +76,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     from forsim.demos import demos_stage
     from forsim.evaluate import evaluate_stage
     from forsim.finetune import finetune_stage
-    from forsim.frea import feasibility_stage, frea_stage, uses_frea
+    from forsim.frea import feasibility_stage, frea_stage
     from forsim.pretrain import pretrain_stage
+    from forsim.recipes import recipe_of
 
     validate(cfg)
     seed_everything(cfg.seed)
@@ -88,9 +90,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         log.info("algo=%s does not forward-simulate: rollout=%s and others=%s are recorded but not used",
                  cfg.algo.name, cfg.rollout.name, cfg.others.name)
 
-    if uses_frea(cfg.algo):
-        log.info("algo=frea trains its policy from scratch: demos=%s and model=%s are recorded but not used",
-                 cfg.demos.name, cfg.model.name)
+    if recipe_of(cfg.algo) == "frea":  # algo.recipe (forsim.recipes)
+        log.info("algo=%s trains its policy from scratch: demos=%s and model=%s are recorded but not used",
+                 cfg.algo.name, cfg.demos.name, cfg.model.name)
         feasibility = _timed("feasibility", feasibility_stage, cfg)
         policy = _timed("frea", frea_stage, cfg, feasibility, run_dir)
         evaluation = _timed("evaluate", evaluate_stage, cfg, policy, run_dir)

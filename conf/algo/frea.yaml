@@ -5,6 +5,7 @@ defaults:
   - /feasibility@feasibility: hjr
   - _self_
 name: frea
+recipe: frea            # forsim.run: forsim.frea's own stages (feasibility, PPO from scratch), then the evaluation
 cbv_control: direct     # forsim.envs.highway: the CBVs act through (acceleration, steering), not the PID tracker
 control_limits:         # action u in R^2 -> control clip(u * limit, -limit, limit)
   acceleration: 3.0     # [m/s^2]

@@ -3,5 +3,6 @@
 # metrics show what the closed-loop world's "realistic" traffic scores, against which IL falls short.
 # No loss: nothing is trained (the pre-trained planner is loaded and runs, but its actions are ignored).
 name: idm
+recipe: finetune        # forsim.recipes: driving logs, pre-training, then (no loss) the evaluation
 act: greedy
 cbv_control: idm        # forsim.envs.highway.make_env: who drives the CBVs (policy | idm)

@@ -4,6 +4,7 @@ defaults:
   - /reward@step_reward: dense   # reward of the executed real step in ("next", "reward")
   - _self_
 name: ppo
+recipe: finetune        # forsim.recipes: driving logs, pre-training, fine-tuning, evaluation
 act: sample             # CBVs sample their candidate; the batch keeps its log-probability
 loss:
   _target_: forsim.algos.ppo.PPOLoss

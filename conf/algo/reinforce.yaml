@@ -3,6 +3,7 @@ defaults:
   - /reward@step_reward: dense   # reward of the executed real step in ("next", "reward")
   - _self_
 name: reinforce
+recipe: finetune        # forsim.recipes: driving logs, pre-training, fine-tuning, evaluation
 act: sample
 loss:
   _target_: forsim.algos.reinforce.REINFORCELoss

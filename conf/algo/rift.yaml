@@ -2,6 +2,7 @@
 # Nodes with _target_ are built by the trainer (forsim.finetune): the loss from the planner, the
 # optimizer from the loss's parameters (both _partial_); the other keys drive the loop.
 name: rift
+recipe: finetune        # forsim.run: driving logs, pre-training, fine-tuning, evaluation (forsim.recipes)
 act: greedy             # acting rule in collection: greedy (highest score) or sample
 loss:
   _target_: forsim.algos.rift.RIFTLoss

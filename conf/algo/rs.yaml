@@ -5,6 +5,7 @@ defaults:
   - override /reward@step_reward: sparse   # -15 collision, -15 off-road; + teacher_coef x teacher reward
   - _self_
 name: rs
+recipe: finetune        # forsim.recipes: driving logs, pre-training, fine-tuning, evaluation
 loss:
   _target_: forsim.algos.rs.RSLoss
   teacher_coef: 0.2

@@ -5,6 +5,7 @@ defaults:
   - override /reward@step_reward: sparse   # reward of the executed real step in ("next", "reward")
   - _self_
 name: rtr
+recipe: finetune        # forsim.recipes: driving logs, pre-training, fine-tuning, evaluation
 loss:
   _target_: forsim.algos.rtr.RTRLoss
   ppo_coef: 5.0

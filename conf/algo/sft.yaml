@@ -3,6 +3,7 @@ defaults:
   - /teacher@teacher: idm_mobil
   - _self_
 name: sft
+recipe: finetune        # forsim.recipes: driving logs, pre-training, fine-tuning, evaluation
 act: greedy
 loss:
   _target_: forsim.algos.sft.SFTLoss

@@ -1,6 +1,6 @@
 # RIFT's stepwise dense reward (docs/reference.md); v_max is the lane's speed limit (CARLA: 20 m/s).
 name: dense
-_target_: forsim.reward.RewardModel
+_target_: forsim.reward.DenseRewardModel
 gamma: 0.98
 collision: -20.0          # plus -|v|
 offroad: -5.0

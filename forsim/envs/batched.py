@@ -25,10 +25,12 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from forsim.config import to_plain
+from forsim.checks import check
 from forsim.envs.cbv import FREE
+from forsim.envs.checks import env_problems, torch_world_problems
 from forsim.envs.highway import GROUP, dones, scene_spec
 from forsim.envs.torch_world import TorchWorld
+from forsim.plain import to_plain
 from forsim.reward import RewardModel, transition_reward
 from forsim.scene import Scene
 from forsim.sim.pid import PIDController
@@ -101,6 +103,7 @@ def make_batched_env(cfg, batch: int | None = None, **kwargs) -> BatchedTrafficE
     from forsim.envs.highway import env_args
     from forsim.envs.torch_world import DTYPES
 
+    check(torch_world_problems(cfg.world))
     keys = OmegaConf.to_container(cfg.env, resolve=True)
     keys.pop("_target_", None)
     keys.update(env_args(cfg, **kwargs))
@@ -135,6 +138,8 @@ class BatchedTrafficEnv(EnvBase):
                  control_limits: tuple[float, float] = (3.0, 0.3), cbv_routes: bool = False,
                  mix: Mapping | None = None, scenarios: Mapping | None = None, device: str | torch.device = "cpu",
                  dtype: torch.dtype = torch.float32):
+        check(env_problems(dict(dt=dt, decision_period=decision_period, duration=duration, n_cbv=n_cbv,
+                                cbv_radius=cbv_radius, cbv_release_radius=cbv_release_radius, scene=scene)))
         super().__init__(batch_size=torch.Size([batch]), device=device)
         if mix is not None:
             raise ValueError("world=torch models env=highway, not env=mix (its junctions stay with highway-env): "

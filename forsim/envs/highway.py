@@ -54,9 +54,11 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from forsim.config import to_plain
+from forsim.checks import check
 from forsim.envs.cbv import FREE, MIN_PATH_SPEED, CBVSelector
+from forsim.envs.checks import env_problems
 from forsim.envs.mix import make_world
+from forsim.plain import to_plain
 from forsim.reward import RewardModel, transition_reward
 from forsim.scene import ROLE_AV, ROLE_BACKGROUND, ROLE_CBV, ROLE_PAD, AgentFeature, Scene
 from forsim.sim.pid import PIDController
@@ -157,6 +159,9 @@ class TrafficEnv(EnvBase):
         mix: Mapping | None = None,
         scenarios: Mapping | None = None,
     ):
+        check(env_problems(dict(dt=dt, decision_period=decision_period, duration=duration, n_cbv=n_cbv,
+                                cbv_radius=cbv_radius, cbv_release_radius=cbv_release_radius, scene=scene, mix=mix,
+                                scenarios=scenarios)))
         super().__init__(batch_size=torch.Size([]))
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")

@@ -13,7 +13,7 @@ CBV selection (``cbv_routes``) and lane export (``lane_spacing`` and crop); the 
 shape depends on, so that scenes of different scenarios stack: ``scene.max_agents``, ``scene.history``
 and ``scene.max_lanes`` from the mix's ``scene``, and every lane padded to the most points any
 scenario's crop has (``lane_points``). The time step, decision period and CBV slots are the mix's too;
-a scenario that sets them otherwise is a config error.
+a scenario that sets them otherwise is a config error (:func:`forsim.envs.checks.mix_problems`).
 """
 
 from __future__ import annotations
@@ -23,40 +23,17 @@ from typing import Any
 
 import numpy as np
 
-from forsim.config import to_plain
+from forsim.checks import check
+from forsim.envs.checks import SHAPE_KEYS, mix_problems
 from forsim.envs.world import World, lane_points
+from forsim.plain import to_plain
 
 MIX_STREAM = 0x6D6978  # ("mix"): the scenario draw's own stream, apart from highway-env's use of the seed
-SHARED_KEYS = ("dt", "decision_period", "n_cbv")  # a scenario of the mix must agree with the mix on these
-SHAPE_KEYS = ("max_agents", "history", "max_lanes")  # the Scene shape, the mix's for every scenario
 
 
 def is_mix(env_cfg: Mapping) -> bool:
     """Whether ``env_cfg`` (``cfg.env``) is a mix of scenarios (it has ``mix`` weights)."""
     return env_cfg.get("mix") is not None
-
-
-def mix_problems(env_cfg: Mapping) -> list[str]:
-    """What is wrong with a mix config (``forsim.config.validate`` reports it): weights that are not
-    non-negative numbers, summing to more than 0, each naming a scenario of ``scenarios``; scenarios that
-    disagree with the mix on ``SHARED_KEYS``."""
-    cfg = to_plain(env_cfg)
-    weights, scenarios = cfg.get("mix") or {}, cfg.get("scenarios") or {}
-    problems = []
-    for name, w in weights.items():
-        if name not in scenarios:
-            problems.append(f"env.mix.{name}: no such scenario in env.scenarios ({', '.join(sorted(scenarios))})")
-        if isinstance(w, bool) or not isinstance(w, int | float) or w < 0:
-            problems.append(f"env.mix.{name}={w!r} must be a number >= 0 (its weight in the draw)")
-    if not problems and not sum(weights.values()) > 0:
-        problems.append(f"env.mix={weights}: the weights sum to 0; give at least one scenario a weight > 0")
-    for name in weights:
-        for key in SHARED_KEYS:
-            own, shared = (scenarios.get(name) or {}).get(key), cfg.get(key)
-            if own is not None and own != shared:
-                problems.append(f"env.scenarios.{name}.{key}={own} differs from the mix's env.{key}={shared}: "
-                                "the scenarios of a mix share it")
-    return problems
 
 
 def weights_of(env_cfg: Mapping) -> dict[str, float]:
@@ -106,9 +83,7 @@ class MixedWorld:
 
     def __init__(self, env_cfg: Any, seed: int | None = None, duration: float | None = None,
                  domain: Mapping | None = None):
-        problems = mix_problems(env_cfg)
-        if problems:
-            raise ValueError("invalid env=mix config:\n  - " + "\n  - ".join(problems))
+        check(mix_problems(env_cfg))
         self.probabilities = weights_of(env_cfg)
         configs = scenario_configs(env_cfg)
         points = scene_shape(env_cfg)[3]

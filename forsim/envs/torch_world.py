@@ -44,9 +44,11 @@ import numpy as np
 import torch
 from gymnasium.utils import seeding
 
-from forsim.config import to_plain
+from forsim.checks import check
+from forsim.envs.checks import torch_world_problems
 from forsim.envs.coverage import COVERED, DTYPE_NAMES
 from forsim.envs.world import draw
+from forsim.plain import to_plain
 from forsim.scene import (
     MAX_BRANCHES,
     N_AGENT_FEATURES,
@@ -74,6 +76,7 @@ from forsim.sim.road import (
 from forsim.sim.traffic import DEFAULT_DRIVER, DELTA_RANGE, DRIVER_FIELDS, Traffic, advance, decide
 
 DTYPES = dict(zip(DTYPE_NAMES, (torch.float32, torch.float64), strict=True))  # world.dtype
+DTYPE_NAME = {dtype: name for name, dtype in DTYPES.items()}
 LANE_WIDTH = 4.0  # [m] StraightLane.DEFAULT_WIDTH
 SPEED_LIMIT = 30.0  # [m/s] HighwayEnv._create_road's speed_limit
 EGO_SPEED = 25.0  # [m/s] HighwayEnv._create_vehicles spawns the ego at this speed
@@ -337,6 +340,7 @@ class TorchWorld:
                  domain: Mapping | None = None, max_frames: int | None = None):
         from forsim.envs.world import _road_spec, lane_points
 
+        check(torch_world_problems({"batch": batch, "dtype": DTYPE_NAME.get(dtype, str(dtype))}))
         cfg = to_plain(env_cfg)
         self.scenario = str(cfg.get("name") or cfg["scenario"])
         check_covered(self.scenario)

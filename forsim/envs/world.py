@@ -57,7 +57,7 @@ from highway_env.utils import class_from_path
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from forsim.config import to_plain
+from forsim.plain import to_plain
 from forsim.scene import (
     MAX_BRANCHES,
     N_AGENT_FEATURES,

@@ -36,25 +36,18 @@ from tensordict import TensorDict
 from torch import nn
 
 from forsim.cache import cached, config_hash
+from forsim.checks import check
 from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds, world_key
 from forsim.device import run_device
+from forsim.frea.checks import feasibility_problems
+from forsim.frea.nets import mlp
 from forsim.frea.observation import AV_ROW, av_observation, av_violates, constraint, nearest_distance
 from forsim.policy import scene_of
 from forsim.scene import AgentFeature, Scene
 
 log = logging.getLogger(__name__)
 
-__all__ = ["mlp", "FeasibilityModel", "reachability_target", "expectile_loss", "feasibility_stage", "feasibility_key"]
-
-
-def mlp(d_in: int, hidden: Sequence[int], d_out: int) -> nn.Sequential:
-    """``[..., d_in] -> Linear/ReLU per ``hidden`` width -> [..., d_out]``."""
-    layers, d = [], d_in
-    for h in hidden:
-        layers += [nn.Linear(d, h), nn.ReLU()]
-        d = h
-    layers.append(nn.Linear(d, d_out))
-    return nn.Sequential(*layers)
+__all__ = ["FeasibilityModel", "reachability_target", "expectile_loss", "feasibility_stage", "feasibility_key"]
 
 
 def reachability_target(h: torch.Tensor, next_value: torch.Tensor, done: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -226,6 +219,7 @@ def train_feasibility(cfg: Any, data: TensorDict, progress: bool = False) -> tup
     from tqdm.auto import tqdm
 
     f = cfg.algo.feasibility
+    check(feasibility_problems(f))
     if len(data) == 0:
         raise ValueError("feasibility: no logged AV transition has a vehicle within "
                          f"algo.feasibility.radius={f.radius} m; raise budget.frea.feasibility.steps")

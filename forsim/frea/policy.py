@@ -29,7 +29,7 @@ from torchrl.modules.distributions import IndependentNormal
 
 from forsim.device import policy_call
 from forsim.envs.highway import GROUP
-from forsim.frea.feasibility import mlp
+from forsim.frea.nets import mlp
 from forsim.frea.observation import cbv_observation, goal_point
 from forsim.policy import scene_of
 

@@ -13,9 +13,13 @@ collision counts as one with the AV when the AV crashed in the same step and the
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
+
+from forsim.checks import check
+from forsim.frea.checks import reward_problems
 
 
 @dataclass(frozen=True)
@@ -28,6 +32,9 @@ class FREAReward:
     goal_bonus: float = 15.0
     collision_penalty: float = 15.0
     av_contact: float = 0.5
+
+    def __post_init__(self) -> None:
+        check(reward_problems(dataclasses.asdict(self)))
 
     def reached(self, next_distance: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
         """``[...]`` bool: the CBV (still ``present`` after the step) is within ``goal_radius`` of the goal."""

@@ -20,7 +20,6 @@ from __future__ import annotations
 import torch
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
-FEASIBILITY_MODES = ("adv", "rs", "none")
 _EPS = 1e-5  # FREA's advantage normalisation epsilon
 
 

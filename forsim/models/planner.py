@@ -28,7 +28,9 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
+from forsim.checks import check
 from forsim.features import AGENT_FEATURES, LANE_ATTRS, LANE_FEATURES, AgentInput, to_agent, to_world
+from forsim.models.checks import planner_problems
 
 __all__ = [
     "MASKED_LOGIT",
@@ -423,6 +425,9 @@ class Planner(nn.Module):
                  n_ref: int = 3, n_lon: int = 4, horizon: int = 40, dt: float = 0.1, dropout: float = 0.0,
                  ref_spacing: float = 5.0, lateral_tau: float = 0.8, history_frames: int = 10,
                  ffn_ratio: int = 4):
+        check(planner_problems(dict(d_model=d_model, n_heads=n_heads, encoder_layers=encoder_layers,
+                                    decoder_layers=decoder_layers, n_ref=n_ref, n_lon=n_lon, horizon=horizon,
+                                    history_frames=history_frames, ffn_ratio=ffn_ratio, ref_spacing=ref_spacing)))
         super().__init__()
         self.d_model, self.n_ref, self.n_lon, self.horizon = d_model, n_ref, n_lon, horizon
         self.dt, self.ref_spacing, self.lateral_tau = dt, ref_spacing, lateral_tau

@@ -15,7 +15,9 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
+from forsim.checks import check
 from forsim.features import AgentInput, to_world
+from forsim.models.checks import predictor_problems
 from forsim.models.planner import SceneEncoder, TrajectoryHead, blocked_forward, constant_velocity, trim_padding
 
 __all__ = ["Predictor", "predictor_loss"]
@@ -24,6 +26,8 @@ __all__ = ["Predictor", "predictor_loss"]
 class Predictor(nn.Module):
     def __init__(self, d_model: int = 64, n_heads: int = 4, encoder_layers: int = 2, horizon: int = 40,
                  dt: float = 0.1, dropout: float = 0.0, history_frames: int = 10, ffn_ratio: int = 4):
+        sizes = dict(d_model=d_model, n_heads=n_heads, encoder_layers=encoder_layers, ffn_ratio=ffn_ratio)
+        check(predictor_problems(sizes, shared=dict(horizon=horizon, history_frames=history_frames)))
         super().__init__()
         self.d_model, self.horizon, self.dt = d_model, horizon, dt
         self.encoder = SceneEncoder(d_model, n_heads, encoder_layers, dropout, history_frames, ffn_ratio)

@@ -16,9 +16,8 @@ re-predicted (``others=stepwise``) every ``replan_period``; it is a multiple of 
 that never re-plan keep it too (it times the stepwise prediction of the other agents).
 
 A paradigm only *selects*; the loop that featurizes, plans and propagates is ``forward.py``. A new
-paradigm is one subclass of ``CenterParadigm`` declaring ``name``, ``replans`` and ``physics`` (and
-``select`` if it re-plans), plus ``conf/rollout/<name>.yaml`` with its ``_target_``, ``name`` and
-``replan_period``.
+paradigm is one subclass of ``CenterParadigm`` declaring ``replans`` and ``physics`` (and ``select`` if it
+re-plans), plus ``conf/rollout/<name>.yaml`` with its ``_target_``, ``name`` and ``replan_period``.
 
 Time alignment: trajectory point ``k`` of a plan made at frame ``p`` is due at frame ``p + k + 1``.
 A re-plan at frame ``f`` (``elapsed = f`` frames after t=0) therefore lines its point ``j`` up with the
@@ -40,19 +39,14 @@ def _argmax_valid(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 class CenterParadigm(abc.ABC):
     """What the forward simulation asks of a centre paradigm; a subclass declares, as class attributes:
 
-    - ``name``: its ``conf/rollout`` name (logs, errors);
     - ``replans``: whether the planner is called at the virtual steps after t=0, ``select`` then
       picking the candidate to follow (a re-planning subclass must define ``select``);
     - ``physics``: whether the centre's states come from PID + bicycle tracking the followed plan
       (else the reference's own points are the states: no controller, no re-plan).
 
-    ``replan_period`` [s] is the virtual step (a multiple of ``dt``); ``name`` is accepted for the
-    YAML's key, the class's own ``name`` is the one used.
+    ``replan_period`` [s] is the virtual step (a multiple of ``dt``); ``name`` is the config's
+    (``rollout.name``: logs, errors), the class's name where the paradigm is built directly.
     """
-
-    @property
-    @abc.abstractmethod
-    def name(self) -> str: ...
 
     @property
     @abc.abstractmethod
@@ -64,6 +58,7 @@ class CenterParadigm(abc.ABC):
 
     def __init__(self, replan_period: float = 0.5, name: str | None = None) -> None:
         self.replan_period = float(replan_period)
+        self.name = name or type(self).__name__
 
     def __init_subclass__(cls, **kwargs) -> None:
         super().__init_subclass__(**kwargs)
@@ -86,22 +81,22 @@ class CenterParadigm(abc.ABC):
 
 
 class PerfectTracking(CenterParadigm):
-    name, replans, physics = "perfect_tracking", False, False
+    replans, physics = False, False
 
 
 class TrajectoryTracking(CenterParadigm):
-    name, replans, physics = "trajectory_tracking", False, True
+    replans, physics = False, True
 
 
 class MaxLikelihood(CenterParadigm):
-    name, replans, physics = "max_likelihood", True, True
+    replans, physics = True, True
 
     def select(self, logits, valid, candidates, reference, reference_index, elapsed):
         return _argmax_valid(logits, valid)
 
 
 class ModeConsistent(CenterParadigm):
-    name, replans, physics = "mode_consistent", True, True
+    replans, physics = True, True
 
     def select(self, logits, valid, candidates, reference, reference_index, elapsed):
         # The reference's own index; if that reference line vanished at the virtual state (e.g. no
@@ -123,7 +118,7 @@ def aligned_ade(candidates: torch.Tensor, reference: torch.Tensor, elapsed: int)
 
 
 class Aligned(CenterParadigm):
-    name, replans, physics = "aligned", True, True
+    replans, physics = True, True
 
     def select(self, logits, valid, candidates, reference, reference_index, elapsed):
         ade = aligned_ade(candidates, reference, elapsed)

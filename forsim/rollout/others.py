@@ -12,8 +12,8 @@ Agents the predictor does not cover (beyond its K nearest neighbours of the cent
 whose prediction has run out (a horizon longer than the predictor's), move by constant action, holding
 the control of their last frame; ``forward.py`` counts and logs them.
 
-A new paradigm is one subclass of ``OthersParadigm`` declaring ``name``, ``uses_predictor`` and
-``repredicts``, plus ``conf/others/<name>.yaml`` with its ``_target_`` and ``name``.
+A new paradigm is one subclass of ``OthersParadigm`` declaring ``uses_predictor`` and ``repredicts``, plus
+``conf/others/<name>.yaml`` with its ``_target_`` and ``name``.
 
 Motion primitives (any leading dims, ``AgentFeature`` layout ``[..., F]``):
 
@@ -39,18 +39,14 @@ class OthersParadigm(abc.ABC):
     """What the forward simulation asks of an other-agent paradigm; a subclass declares, as class
     attributes:
 
-    - ``name``: its ``conf/others`` name (logs, errors);
     - ``uses_predictor``: whether the agents follow the predictor (from one call at t=0, once per
       state), else they all move by constant action;
     - ``repredicts``: whether every live branch is re-predicted at each virtual step after t=0 (needs
       ``uses_predictor``).
 
-    ``name`` is accepted for the YAML's key; the class's own ``name`` is the one used.
+    ``name`` is the config's (``others.name``: logs, errors), the class's name where the paradigm is built
+    directly.
     """
-
-    @property
-    @abc.abstractmethod
-    def name(self) -> str: ...
 
     @property
     @abc.abstractmethod
@@ -61,7 +57,7 @@ class OthersParadigm(abc.ABC):
     def repredicts(self) -> bool: ...
 
     def __init__(self, name: str | None = None) -> None:
-        del name  # the YAML's key: the class's own name is used
+        self.name = name or type(self).__name__
 
     def __init_subclass__(cls, **kwargs) -> None:
         super().__init_subclass__(**kwargs)
@@ -73,15 +69,15 @@ class OthersParadigm(abc.ABC):
 
 
 class ConstantAction(OthersParadigm):
-    name, uses_predictor, repredicts = "constant_action", False, False
+    uses_predictor, repredicts = False, False
 
 
 class SinglePrediction(OthersParadigm):
-    name, uses_predictor, repredicts = "single", True, False
+    uses_predictor, repredicts = True, False
 
 
 class StepwisePrediction(OthersParadigm):
-    name, uses_predictor, repredicts = "stepwise", True, True
+    uses_predictor, repredicts = True, True
 
 
 def held_action_step(agents: torch.Tensor, acc: torch.Tensor, steer: torch.Tensor, dt: float) -> torch.Tensor:
