@@ -1,15 +1,51 @@
-"""Shared fixtures: composed configs and a session-wide cache of tiny driving logs / pre-training."""
+"""Shared fixtures: composed configs, the components' lists read from the config groups, and a session-wide
+cache of tiny driving logs / pre-training.
+
+Two tiers (``pyproject.toml``): ``python -m pytest`` runs the fast one (units, config composition in-process,
+one in-process ``budget=tiny`` run); ``python -m pytest -m slow`` runs the tests marked ``slow`` (command-line
+and launcher subprocesses, every algo's pipeline, resume, the junction, FREA and idm pipelines, parity runs
+against highway-env, golden logs, ``StrictPlacement`` runs). ``.ci/run`` runs both.
+"""
 
 from __future__ import annotations
 
+from importlib import resources
+
 import pytest
 import torch
+from omegaconf import OmegaConf
 
-from forsim.config import compose
+from forsim.config import CONFIG_MODULE, compose, group_choices
 
 
 def compose_cfg(*overrides: str):
     return compose(list(overrides))
+
+
+# --- the components, read from the config groups (a new choice is tested without editing a list) -------------
+
+
+def group_node(group: str, choice: str):
+    """``conf/<group>/<choice>.yaml`` as written (not composed: its own keys, cheap to read)."""
+    return OmegaConf.load(resources.files(CONFIG_MODULE).joinpath(group, f"{choice}.yaml"))
+
+
+def fine_tuning_algos() -> list[str]:
+    """The algos that fine-tune the pre-trained planner with a loss (``recipe: finetune`` and a ``loss`` node):
+    every ``conf/algo`` choice but the evaluated-as-is (il), the reference (idm) and FREA's own recipe."""
+    return [a for a in group_choices("algo")
+            if group_node("algo", a).get("recipe") == "finetune" and "loss" in group_node("algo", a)]
+
+
+def scenarios() -> list[str]:
+    """The single scenarios of ``conf/env`` (``env=mix`` draws among them)."""
+    return [e for e in group_choices("env") if "mix" not in group_node("env", e)]
+
+
+def junctions() -> list[str]:
+    """The scenarios whose CBVs are chosen along routes (``env.cbv_routes: true``: the roundabout, the
+    intersection)."""
+    return [e for e in scenarios() if group_node("env", e).get("cbv_routes", False)]
 
 
 def varied_heads(model: torch.nn.Module) -> torch.nn.Module:
@@ -45,18 +81,16 @@ def tiny_cfg(cache_dir):
 
 @pytest.fixture(scope="session")
 def tiny_logs(tiny_cfg):
+    """The tiny driving logs, built once per test session in its cache (``StrictPlacement``'s check of them is a
+    slow test of tests/test_device.py, which builds them again in a cache of its own)."""
     from forsim.demos import load_or_build_demos
-    from forsim.device import StrictPlacement
 
-    with StrictPlacement():  # every tensor of the batched world's logs is placed on cfg.device (forsim.device)
-        return load_or_build_demos(tiny_cfg, progress=False)
+    return load_or_build_demos(tiny_cfg, progress=False)
 
 
 @pytest.fixture(scope="session")
 def tiny_pretrained(tiny_cfg, tiny_logs):
-    from forsim.device import StrictPlacement
     from forsim.pretrain import load_or_pretrain
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    with StrictPlacement():  # and every tensor of pre-training
-        return load_or_pretrain(tiny_cfg, tiny_logs, progress=False)
+    return load_or_pretrain(tiny_cfg, tiny_logs, progress=False)

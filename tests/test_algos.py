@@ -36,7 +36,7 @@ from forsim.algos.teacher import idm_acceleration
 from forsim.models.planner import Planner
 from forsim.scene import MAX_BRANCHES, ROLE_AV, ROLE_BACKGROUND, ROLE_CBV, ROLE_PAD, Scene
 
-from .conftest import compose_cfg
+from .conftest import compose_cfg, fine_tuning_algos
 
 D = 16
 
@@ -317,13 +317,14 @@ def full_batch(b=6, G=6):
     return td
 
 
-@pytest.mark.parametrize("algo", ["rift", "grpo", "ppo", "reinforce", "sft", "rtr", "rs"])
+@pytest.mark.parametrize("algo", fine_tuning_algos())
 def test_gradients_reach_only_the_trainable_parameters(algo):
     cfg = compose_cfg(f"algo={algo}")
     p = planner()
     loss = make_loss(cfg.algo, p)
     trainable = list(p.score_head.parameters())
-    if algo in ("ppo", "rtr"):
+    critic = Need.ADVANTAGE in loss.needs  # GAE's value net trains beside the score head (ppo, rtr)
+    if critic:
         assert isinstance(loss.value_net, ValueNet)
         trainable += list(loss.value_net.parameters())
     assert {id(x) for x in loss.parameters()} == {id(x) for x in trainable}
@@ -341,7 +342,7 @@ def test_gradients_reach_only_the_trainable_parameters(algo):
     assert all(g is not None for g in score_grads) and any(g.abs().sum() > 0 for g in score_grads)
     others = [x for n, x in p.named_parameters() if not n.startswith("score_head.")]
     assert others and all(x.grad is None for x in others)
-    if algo in ("ppo", "rtr"):
+    if critic:
         assert all(x.grad is not None for x in loss.value_net.parameters())
 
 

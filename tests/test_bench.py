@@ -5,13 +5,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import forsim.bench
 from forsim.bench.forward import FORWARD_PAIRS
 from forsim.rows import FORSIM_SIM, RIFT_SIM, paradigm_pairs
 
-BENCHMARKS = ("env", "planner", "forward")
+BENCHMARKS = ("env", "planner", "forward", "evallog")
 
 
+@pytest.mark.slow
 def test_help_imports_neither_torchrl_nor_tensordict_nor_highway_env():
     code = (
         "import sys\n"

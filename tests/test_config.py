@@ -76,12 +76,14 @@ def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
                           text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_help_lists_groups_and_choices(tmp_path):
     out = run_cli("--help", cwd=tmp_path).stdout
     for group in GROUPS:
         assert f"{group}: " + ", ".join(choices(group)) in out
 
 
+@pytest.mark.slow
 def test_unknown_choice_fails_before_work_listing_valid_ones(tmp_path):
     res = run_cli("algo=nope", cwd=tmp_path)
     assert res.returncode != 0
@@ -91,15 +93,72 @@ def test_unknown_choice_fails_before_work_listing_valid_ones(tmp_path):
     assert not (tmp_path / "outputs").exists()
 
 
+@pytest.mark.slow
 def test_unknown_key_fails_before_work(tmp_path):
     res = run_cli("env.lanes=3", cwd=tmp_path)
     assert res.returncode != 0 and "env.lanes" in res.stderr
     assert not (tmp_path / "outputs").exists()
 
 
+@pytest.mark.slow
 def test_impossible_value_fails_with_key_and_exit_code(tmp_path):
     res = run_cli("env.decision_period=0.25", "hydra.run.dir=run", cwd=tmp_path)
     assert res.returncode == 2
     assert "env.decision_period=0.25 is not a multiple of env.dt=0.1" in res.stdout + res.stderr
     # A rejected config writes nothing: no run folder is left behind.
     assert not (tmp_path / "run").exists()
+
+
+def test_a_missing_key_is_an_error_naming_it_and_null_stays_allowed_where_it_may_be():
+    from omegaconf import open_dict
+
+    cfg = make()
+    with open_dict(cfg):
+        del cfg.model["n_lon"], cfg.env.scene["history"], cfg.budget.eval["duration"], cfg.algo["recipe"]
+    with pytest.raises(ConfigError) as err:
+        validate(cfg)
+    for key in ("model.n_lon", "env.scene.history", "budget.eval.duration", "algo.recipe"):
+        assert f"{key} is missing" in str(err.value)
+    validate(make("budget.finetune.torch_worlds=null", "pretrain_checkpoint=null", "workers=null"))
+    with pytest.raises(ConfigError, match=r"env\.duration=None"):  # null only under env=mix (each scenario's own)
+        validate(make("env.duration=null"))
+
+
+def test_every_problem_is_reported_at_once():
+    with pytest.raises(ConfigError) as err:
+        validate(make("model.d_model=-3", "env.n_cbv=0", "budget.eval.episodes=0", "reward.gamma=2"))
+    for key in ("model.d_model", "env.n_cbv", "budget.eval.episodes", "reward.gamma"):
+        assert f"{key}=" in str(err.value)
+
+
+def test_every_algo_declares_its_recipe():
+    from forsim.recipes import RECIPES
+
+    recipes = {choice: make(f"algo={choice}").algo.recipe for choice in choices("algo")}
+    assert set(recipes.values()) <= set(RECIPES) and recipes["frea"] == "frea" and recipes["rift"] == "finetune"
+
+
+def test_components_built_directly_refuse_bad_arguments_naming_the_key():
+    from forsim.envs.highway import TrafficEnv
+    from forsim.models.planner import Planner
+
+    with pytest.raises(ConfigError, match=r"model\.d_model=-3 must be a whole number"):
+        Planner(d_model=-3)
+    with pytest.raises(ConfigError, match=r"model\.d_model=30 is not divisible by model\.n_heads=4"):
+        Planner(d_model=30, n_heads=4)
+    env = make().env
+    with pytest.raises(ConfigError, match=r"env\.n_cbv=0 must be a whole number"):
+        TrafficEnv(scene=env.scene, highway=env.highway, reward=None, n_cbv=0)
+    with pytest.raises(ConfigError, match=r"env\.scene\.max_agents is missing"):
+        TrafficEnv(scene={"history": 10}, reward=None)
+
+
+@pytest.mark.slow
+def test_the_config_check_imports_no_torch(tmp_path):
+    """A refused run answers at once: the groups' rules live in light modules beside their components."""
+    code = ("import sys\nfrom forsim.config import compose, validate\n"
+            "for o in ([], ['env=mix'], ['algo=frea'], ['algo=ppo', 'world=highway_env']):\n    validate(compose(o))\n"
+            "print(sorted(m for m in ('torch', 'torchrl', 'highway_env', 'gymnasium') if m in sys.modules))")
+    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[]"

@@ -147,6 +147,7 @@ def test_load_validates_shapes(built, tmp_path):
     assert not (logs[:2] == logs[2:4]).all()
 
 
+@pytest.mark.slow
 def test_logs_built_in_worker_processes_are_the_serial_logs():
     # Each episode depends on its seed alone: the processes change how fast, not what, and keep the order.
     cfg = compose(["env=mix", "budget=tiny"])

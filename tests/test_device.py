@@ -1,8 +1,9 @@
 """``device=``: the config check, and the placement guard that tests the CPU path without a GPU (forsim.device).
 
-The whole pipeline runs under the guard elsewhere: the tiny driving logs and pre-training (``conftest``), every
-algo's fine-tuning with its forward simulation (``test_finetune``), a whole run with its batched evaluation
-(``test_finetune``'s same-seed test) and FREA's stages (``test_frea``).
+The whole pipeline runs under the guard elsewhere, in the slow tier: the tiny driving logs and pre-training (here,
+in a cache of their own, against the session's), every algo's fine-tuning with its forward simulation
+(``test_finetune``), a whole run with its batched evaluation (``test_finetune``'s same-seed test) and FREA's stages
+(``test_frea``).
 """
 
 from __future__ import annotations
@@ -69,3 +70,17 @@ def test_device_cuda_without_a_gpu_says_so_and_names_the_fix():
 
 def test_device_cpu_validates():
     validate(compose_cfg("device=cpu"))
+
+
+@pytest.mark.slow
+def test_driving_logs_and_pretraining_place_every_tensor_and_equal_the_unguarded_ones(tiny_pretrained, tmp_path):
+    from forsim.demos import load_or_build_demos
+    from forsim.pretrain import load_or_pretrain
+
+    cfg = compose_cfg("budget=tiny", f"cache_dir={tmp_path}")  # a cache of its own: both stages run under the guard
+    with StrictPlacement():  # every tensor of the batched world's logs and of pre-training is placed on cfg.device
+        logs = load_or_build_demos(cfg, progress=False)
+        pre = load_or_pretrain(cfg, logs, progress=False)
+    for (name, p), p0 in zip(pre.planner.state_dict().items(), tiny_pretrained.planner.state_dict().values(),
+                             strict=True):
+        assert torch.equal(p, p0), name  # the guard checks placement only: the same weights as the session's

@@ -56,6 +56,7 @@ def check_sample(name, values: np.ndarray, spec) -> None:
         assert values.min() - low < 0.05 * (high - low) and high - values.max() < 0.05 * (high - low), name
 
 
+@pytest.mark.slow
 def test_driver_parameters_are_drawn_as_configured():
     spec = human().drivers
     drivers = draw_drivers(spec, np.random.default_rng(0), N_DRAWS)
@@ -121,6 +122,7 @@ def test_a_human_episode_has_drawn_drivers_and_another_road(human_world):
         world.env.config["vehicles_density"] != cfg.env.highway.vehicles_density
 
 
+@pytest.mark.slow
 def test_human_episodes_are_deterministic_per_seed(human_world):
     cfg, _ = human_world
     a, b, c = (World(cfg.env, seed=s, domain=cfg.demos) for s in (7, 7, 8))
@@ -132,6 +134,7 @@ def test_human_episodes_are_deterministic_per_seed(human_world):
     assert [v.driver for v in a.vehicles] != [v.driver for v in c.vehicles]
 
 
+@pytest.mark.slow
 def test_reaction_time_delays_the_idm_command_and_the_lane_keeping_wanders(human_world, monkeypatch):
     cfg, _ = human_world
     world = World(cfg.env, seed=5, domain=cfg.demos)
@@ -170,6 +173,7 @@ def logs_cfg(tmp_path, demos: str, budget: str = "tiny"):
     return compose([f"budget={budget}", f"demos={demos}", f"cache_dir={tmp_path}", "world=highway_env"])
 
 
+@pytest.mark.slow
 def test_matched_logs_are_those_of_commit_ffb77bb(tmp_path):
     """Before the demos group (commit ffb77bb) the logs of ``budget=tiny seed=0`` summed to these values
     (built there with ``load_or_build_demos``; bit-identical here on the machine that recorded them)."""
@@ -180,6 +184,7 @@ def test_matched_logs_are_those_of_commit_ffb77bb(tmp_path):
         assert float(logs[key].double().sum()) == pytest.approx(total, rel=1e-9), key
 
 
+@pytest.mark.slow
 def test_matched_logs_are_the_worlds_own_and_the_domains_never_share_a_cache_entry(tmp_path):
     matched, human_cfg = logs_cfg(tmp_path, "matched"), logs_cfg(tmp_path, "human")
     assert demos_path(matched) != demos_path(human_cfg)
@@ -222,7 +227,9 @@ def world_states(env_cfg, seed: int, duration: float) -> list[dict[int, np.ndarr
     return states
 
 
+@pytest.mark.slow
 def test_algo_idm_runs_end_to_end_and_its_cbvs_drive_as_the_world_does(tmp_path, cache_dir):
+    from forsim.evallog import read_eval_log
     from forsim.run import run as run_recipe
 
     run = tmp_path / "run"
@@ -232,7 +239,7 @@ def test_algo_idm_runs_end_to_end_and_its_cbvs_drive_as_the_world_does(tmp_path,
     assert metrics[list(metric_keys())].notna().all(axis=None)
     assert not (run / "finetune.pt").exists()  # nothing trained
 
-    log = pd.read_csv(run / "eval_log.csv.gz")
+    log = read_eval_log(run)
     cbv = log[log.role == "cbv"]
     assert len(cbv) > 0 and (cbv.cbv_slot >= 0).all()
     # Every logged vehicle, the CBVs included, is where a world that nobody overrides puts it.

@@ -294,6 +294,7 @@ def test_dense_reward_of_a_clean_lane_following_step():
     assert reward == pytest.approx(5 * per_frame, rel=0.02)
 
 
+@pytest.mark.slow
 def test_cbv_control_idm_leaves_the_cbvs_to_the_worlds_idm():
     """algo=idm: slots are held as usual, but no override is applied: the world evolves exactly as one that
     nothing drives, whatever the action says; the policy's own control moves the CBVs elsewhere."""

@@ -14,15 +14,16 @@ from forsim.finetune import FineTuner, NonFiniteLossError, real_futures
 from forsim.run import run
 from forsim.scene import MAX_BRANCHES, Scene
 
-from .conftest import compose_cfg
+from .conftest import compose_cfg, fine_tuning_algos
 
-ALGOS = ["rift", "grpo", "ppo", "reinforce", "sft", "rtr", "rs"]
+ALGOS = fine_tuning_algos()  # conf/algo's choices that fine-tune with a loss
 
 
 def cfg_for(cache_dir, *overrides):
     return compose_cfg("budget=tiny", f"cache_dir={cache_dir}", *overrides)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ALGOS)
 def test_every_algo_completes_tiny_with_finite_losses_and_scalars(algo, cache_dir, tiny_pretrained, tmp_path):
     others = "others=constant_action" if algo == "grpo" else "others=stepwise"
@@ -51,6 +52,7 @@ def _weights(out):
         [t.clone() for t in out.predictor.state_dict().values()]
 
 
+@pytest.mark.slow
 def test_resume_after_interruption_gives_the_straight_run_weights(cache_dir, tiny_pretrained, tmp_path, monkeypatch):
     cfg = cfg_for(cache_dir, "algo=rift", "others=single", "budget.finetune.iterations=2")
     torch.manual_seed(0)
@@ -82,12 +84,14 @@ def test_resume_after_interruption_gives_the_straight_run_weights(cache_dir, tin
     assert all(torch.equal(a, b) for a, b in zip(straight, again, strict=True))
 
 
+@pytest.mark.slow
 def test_checkpoint_of_another_config_is_refused(cache_dir, tiny_pretrained, tmp_path):
     FineTuner(cfg_for(cache_dir, "algo=sft"), tiny_pretrained, tmp_path, progress=False).run()
     with pytest.raises(RuntimeError, match="another config"):
         FineTuner(cfg_for(cache_dir, "algo=sft", "seed=1"), tiny_pretrained, tmp_path, progress=False).run()
 
 
+@pytest.mark.slow
 def test_nan_loss_stops_naming_the_term_and_keeps_the_last_good_checkpoint(cache_dir, tiny_pretrained, tmp_path,
                                                                            monkeypatch):
     cfg = cfg_for(cache_dir, "algo=reinforce", "budget.finetune.iterations=2")
@@ -108,6 +112,7 @@ def test_nan_loss_stops_naming_the_term_and_keeps_the_last_good_checkpoint(cache
     assert torch.load(tmp_path / "finetune.pt", weights_only=False)["iteration"] == 1
 
 
+@pytest.mark.slow
 def test_two_runs_with_the_same_seed_give_identical_metrics(cache_dir, tiny_pretrained, tmp_path):
     cfg = cfg_for(cache_dir, "algo=ppo")
     for name, placement in (("a", contextlib.nullcontext), ("b", StrictPlacement)):

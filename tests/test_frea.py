@@ -53,6 +53,7 @@ def test_expectile_loss_weights_negative_residuals_by_the_expectile():
     torch.testing.assert_close(expectile_loss(diff, 0.9), torch.tensor([0.9 * 4, 0.1 * 1, 0.0, 0.1 * 9]))
 
 
+@pytest.mark.slow
 def test_value_fitted_offline_separates_states_that_lead_to_a_violation(cache_dir, one_thread):
     """Synthetic transitions on a 2-number state: x > 0 ends in a violation (h = M, done), x < 0 stays
     safe (s' = s); the fitted V_h is positive (outside the LFR) on the first and not on the second. A short
@@ -244,6 +245,7 @@ def test_direct_control_env_applies_the_cbvs_acceleration(cache_dir, one_thread)
     assert speeds[3.0] > 1.0 and speeds[-3.0] < -1.0
 
 
+@pytest.mark.slow
 def test_direct_control_on_the_batched_world_drives_each_worlds_cbvs(cache_dir, one_thread):
     """world=torch: the action [E, n, 2] is clipped to the limits and held over the step, world by world, and the
     FREA policy acts on every world's slots at once."""
@@ -274,6 +276,7 @@ def test_direct_control_on_the_batched_world_drives_each_worlds_cbvs(cache_dir, 
     assert (control[~td[GROUP, "mask"]] == 0).all()
 
 
+@pytest.mark.slow
 def test_feasibility_cache_of_another_config_is_rebuilt_with_a_message(cache_dir, caplog, one_thread):
     cfg = frea_cfg(cache_dir)
     feasibility_stage(cfg, progress=False)
@@ -321,6 +324,7 @@ def test_the_batched_world_has_its_own_frea_budget(cache_dir):
     assert feasibility_path(torch_cfg) != feasibility_path(env_cfg)
 
 
+@pytest.mark.slow
 def test_feasibility_modes_choose_the_advantage_and_reward(cache_dir, tmp_path, one_thread):
     """One collected batch through the trainer of each mode (the same critic init): none normalises A_r;
     adv keeps it exactly where V_h(s) <= 0 and V_h(s') <= 0; rs subtracts clamp(V_h(s'), 0, 8) / 8."""
@@ -345,8 +349,10 @@ def test_feasibility_modes_choose_the_advantage_and_reward(cache_dir, tmp_path, 
     torch.testing.assert_close(rs["next", "reward"], none["next", "reward"] - penalty)
 
 
+@pytest.mark.slow
 def test_tiny_frea_runs_end_to_end_and_writes_every_metric(cache_dir, tmp_path, caplog, one_thread):
     from forsim.device import StrictPlacement
+    from forsim.evallog import read_eval_log
     from forsim.evaluate import eval_episodes
     from forsim.metrics import metric_keys
     from forsim.rows import IDENTITY, row_of
@@ -369,7 +375,7 @@ def test_tiny_frea_runs_end_to_end_and_writes_every_metric(cache_dir, tmp_path, 
     for name in ("frea/reward_mean", "frea/unsafe_ratio", "loss_objective", "loss_critic", "loss_entropy"):
         values = pd.read_csv(scalars / f"{name}.csv", header=None)[1]
         assert len(values) == cfg.budget.frea.iterations and values.map(math.isfinite).all(), name  # tiny: same
-    log = pd.read_csv(tmp_path / "eval_log.csv.gz")
+    log = read_eval_log(tmp_path)
     # The ticks a CBV drove: its row's role is the one after the step, so a vehicle chosen at a step's end is
     # logged as a CBV for that step though IDM drove it; take the rows of vehicles already CBVs a step before.
     frames = round(cfg.env.decision_period / cfg.env.dt)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torchrl.collectors import Collector
 
@@ -12,6 +13,7 @@ from forsim.rollout.hook import ForwardSimulationHook
 from .conftest import compose_cfg
 
 
+@pytest.mark.slow
 def test_hook_as_collector_postproc_matches_rows(cache_dir, tiny_pretrained):
     cfg = compose_cfg("budget=tiny", f"cache_dir={cache_dir}", "others=constant_action")
     hook = ForwardSimulationHook.from_cfg(cfg, tiny_pretrained.planner, tiny_pretrained.predictor)

@@ -13,12 +13,12 @@ from highway_env.vehicle.behavior import IDMVehicle
 from forsim.envs.cbv import CBVSelector, path_conflict, path_criticality
 from forsim.envs.world import JunctionIDMVehicle, World
 from forsim.sim import boxes_intersect
-from tests.conftest import compose_cfg
+from tests.conftest import compose_cfg, junctions
 
 from .test_scene import _reference, env_cfg
 from .test_sim import _hw_polygon
 
-JUNCTIONS = ("roundabout", "intersection")
+JUNCTIONS = junctions()  # conf/env's scenarios with cbv_routes: the roundabout, the intersection
 # The Scene's lanes are 1 m chords of highway-env's arcs: on the 9 m right turns a chord is up to 14 mm
 # off the arc, and its heading up to 0.056 rad off the tangent (which distance_with_heading weighs 1:1).
 CHORD_MARGIN = 0.06
@@ -49,6 +49,7 @@ def lane_points(world: World, rng: np.random.Generator, n: int):
     return xy, yaw
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", JUNCTIONS)
 def test_closest_lane_and_on_road_match_highway_env_on_junction_maps(name):
     world = junction_map(name)
@@ -83,6 +84,7 @@ def test_closest_lane_and_on_road_match_highway_env_on_junction_maps(name):
     assert sum(k in curved for k in keys) > 500  # the arcs are well covered
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", JUNCTIONS)
 def test_lane_coordinates_on_circular_lanes_are_highway_envs(name):
     world = junction_map(name)
@@ -107,6 +109,7 @@ def test_lane_coordinates_on_circular_lanes_are_highway_envs(name):
         assert float(scene.lane_length[j]) == pytest.approx(lane.length, abs=0.01)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", JUNCTIONS)
 def test_boxes_on_junction_maps_collide_as_highway_envs_polygons(name):
     world = junction_map(name)
@@ -149,6 +152,7 @@ def test_junction_lane_topology():
     assert world.road.network.next_lane(("o0", "ir0", 0), position=np.array([2.0, 11.0])) == names[j]
 
 
+@pytest.mark.slow
 def test_the_intersection_spawns_and_removes_vehicles_and_keeps_idm_constants_to_itself():
     defaults = (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN)
     world = World(env_cfg("intersection"), seed=3)
@@ -176,13 +180,14 @@ def test_the_intersection_spawns_and_removes_vehicles_and_keeps_idm_constants_to
     torch.testing.assert_close(again.scene().agents, other.scene().agents)  # the same seed, the same traffic
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", JUNCTIONS)
-def test_a_tiny_run_on_a_junction(name, tmp_path):
-    """The whole recipe (logs, pre-training, fine-tuning, evaluation) on a junction, in this process: the command
-    line around it is the same for every env and tested in test_rundir."""
+def test_a_tiny_run_on_a_junction(name, cache_dir, tmp_path):
+    """The whole recipe (logs, pre-training, fine-tuning, evaluation) on a junction, in this process and the test
+    run's cache: the command line around it is the same for every env and tested in test_rundir."""
     from forsim.run import run
 
-    run(compose_cfg(f"env={name}", "budget=tiny", f"cache_dir={tmp_path / 'cache'}"), tmp_path / "run")
+    run(compose_cfg(f"env={name}", "budget=tiny", f"cache_dir={cache_dir}"), tmp_path / "run")
     metrics = (tmp_path / "run" / "metrics.csv").read_text()
     assert f",{name}," in metrics
 
@@ -235,6 +240,7 @@ def test_a_vehicle_on_a_crossing_route_becomes_a_cbv_at_a_junction_only_with_pat
                      path_step=STEP).tolist() == [11, -1]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", JUNCTIONS)
 def test_junction_env_specs_and_cbvs_from_other_approaches(name):
     from torchrl.envs.utils import check_env_specs
@@ -305,6 +311,7 @@ def test_a_vehicle_approaching_the_intersection_has_the_three_turns_as_reference
     assert ordered[2] == pytest.approx(np.pi / 2, abs=0.15)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", JUNCTIONS)
 def test_reference_lines_have_no_hole_through_junctions(name):
     # Every vehicle's reference lines over an episode: their valid points are one run (the planner's

@@ -39,6 +39,7 @@ def test_each_seed_draws_its_scenario_by_the_weights():
     assert weights_of(cfg.env) == {"highway": 0.6, "roundabout": 0.2, "intersection": 0.2}
 
 
+@pytest.mark.slow
 def test_a_mixed_world_plays_each_scenario_as_its_own_world_does(mix_cfg):
     mixed = MixedWorld(mix_cfg.env)
     configs = scenario_configs(mix_cfg.env)
@@ -87,6 +88,7 @@ def test_a_weight_for_no_scenario_and_all_zero_weights_are_refused():
         validate(compose(["env=mix", *zeros]))
 
 
+@pytest.mark.slow
 def test_the_logs_domain_draws_each_scenarios_road_and_names_a_missing_one():
     cfg = compose(["env=roundabout", "demos=human"])
     radii = {World(cfg.env, seed=s, domain=cfg.demos).env.config["roundabout_radius"] for s in range(12)}

@@ -273,6 +273,7 @@ def test_predictor_loss_hand_computed():
     assert empty["loss"].item() == 0.0
 
 
+@pytest.mark.slow
 def test_bench_planner_prints_fraction_last(capsys):
     from forsim.bench import __main__ as bench
 

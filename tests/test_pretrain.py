@@ -54,6 +54,7 @@ def test_target_mode_picks_the_lane_driven_and_the_closest_speed():
     assert ref.item() == 0
 
 
+@pytest.mark.slow
 def test_pretraining_reduces_the_held_out_loss(tiny_cfg, tiny_logs, tiny_pretrained):
     # The untrained planner already proposes its anchor trajectories exactly (its heads start at zero),
     # so the tiny budget's two epochs barely move it: train a little longer on the same tiny logs.

@@ -6,7 +6,9 @@ import pytest
 import torch
 
 from forsim.reward import (
+    DenseRewardModel,
     RewardModel,
+    SparseRewardModel,
     dense_terms,
     discounted_return,
     group_advantage,
@@ -107,10 +109,29 @@ def test_kinematics_from_states():
 
 
 def test_reward_model_from_config_values():
-    dense = RewardModel("dense", gamma=0.98, collision=-20.0, time=-0.2)
+    dense = DenseRewardModel("dense", gamma=0.98, collision=-20.0, time=-0.2)
     r = dense.step_reward(t(0.0), t(1.0), t(0.0), t(0.0), t(0.0), t(30.0), t(False), t(False))
     assert r == pytest.approx(0.5 * 0.25 + 0.6 * 0.05 / math.exp(-0.5) - 0.2)
-    sparse = RewardModel("sparse", collision=-15.0, offroad=-15.0)
+    sparse = SparseRewardModel("sparse", collision=-15.0, offroad=-15.0)
     assert sparse.step_reward(None, None, None, None, None, None, t(True), t(False)) == -15.0
-    with pytest.raises(ValueError, match="reward.name"):
-        RewardModel("shaped")
+    with pytest.raises(TypeError, match="abstract"):
+        RewardModel("shaped")  # a reward model is a subclass, picked by the config's _target_
+
+
+def test_the_reward_is_chosen_by_target_and_checks_its_arguments():
+    from hydra.utils import instantiate
+
+    from forsim.checks import ConfigError
+    from forsim.config import compose
+
+    for choice, cls in (("dense", DenseRewardModel), ("sparse", SparseRewardModel)):
+        cfg = compose([f"reward={choice}"]).reward
+        model = instantiate(cfg)
+        assert type(model) is cls and model.name == choice and cfg._target_ == f"forsim.reward.{cls.__name__}"
+    custom = instantiate({"_target_": "forsim.reward.SparseRewardModel", "name": "dense", "collision": -1.0})
+    assert isinstance(custom, SparseRewardModel)  # the target picks the model, not the name
+    assert custom.step_reward(None, None, None, None, None, None, t(True), t(True)) == -16.0
+    with pytest.raises(ConfigError, match=r"reward\.gamma=1\.5 must be in \(0, 1\]"):
+        DenseRewardModel(gamma=1.5)
+    with pytest.raises(ConfigError, match="reward.comfort: SparseRewardModel .* has no such weight"):
+        SparseRewardModel("sparse", comfort=-0.8)

@@ -3,11 +3,13 @@ collisions, off-road, the reward on the rollout, and batched results against the
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
 import pytest
 import torch
+from omegaconf import open_dict
 from tensordict import TensorDict
 from torch import nn
 
@@ -15,7 +17,7 @@ from forsim.config import compose
 from forsim.features import featurize, to_agent, to_world
 from forsim.models.planner import Planner
 from forsim.models.predictor import Predictor
-from forsim.reward import RewardModel, dense_terms
+from forsim.reward import DenseRewardModel, dense_terms
 from forsim.rollout.center import (
     Aligned,
     CenterParadigm,
@@ -135,8 +137,8 @@ class Counting(nn.Module):
         return self.inner(f, **kwargs)
 
 
-def make_sim(cfg, center, others, planner=None, predictor=None, reward="dense"):
-    return ForwardSimulator(center, others, planner, predictor, RewardModel(reward), cfg.model, dt=DT,
+def make_sim(cfg, center, others, planner=None, predictor=None, reward=None):
+    return ForwardSimulator(center, others, planner, predictor, reward or DenseRewardModel(), cfg.model, dt=DT,
                             horizon_s=T * DT)
 
 
@@ -195,10 +197,10 @@ def test_replanning_paradigms_select_as_defined(cfg, paradigm):
     assert planner.calls == R - 1 == sim.stats["planner_calls"]
     g = torch.arange(6)
     expected = {
-        "max_likelihood": [g] + [torch.full((6,), 4)] * (R - 1),
-        "mode_consistent": [g] * R,
-        "aligned": [g, g] + [torch.tensor([1, 0, 2, 3, 4, 5])] * (R - 2),  # inverse of perm = perm
-    }[paradigm.name]
+        MaxLikelihood: [g] + [torch.full((6,), 4)] * (R - 1),
+        ModeConsistent: [g] * R,
+        Aligned: [g, g] + [torch.tensor([1, 0, 2, 3, 4, 5])] * (R - 2),  # inverse of perm = perm
+    }[type(paradigm)]
     assert torch.equal(out["chosen"], torch.stack(expected, -1).expand(2, -1, -1))
     assert not out["collision"].any()
 
@@ -268,22 +270,22 @@ def test_paradigm_bases_are_abstract_and_check_what_a_paradigm_declares():
         OthersParadigm()
 
     class NoPhysics(CenterParadigm):
-        name, replans = "no_physics", False
+        replans = False
 
     with pytest.raises(TypeError, match="physics"):
         NoPhysics()
     with pytest.raises(TypeError, match="must define select"):
         class NoSelect(CenterParadigm):
-            name, replans, physics = "no_select", True, True
+            replans, physics = True, True
     with pytest.raises(TypeError, match="must use the predictor"):
         class RepredictsWithoutPredictor(OthersParadigm):
-            name, uses_predictor, repredicts = "contradiction", False, True
+            uses_predictor, repredicts = False, True
 
 
 class LeastLikely(CenterParadigm):
     """A new centre paradigm: re-plan, follow the valid candidate of lowest score."""
 
-    name, replans, physics = "least_likely", True, True
+    replans, physics = True, True
 
     def select(self, logits, valid, candidates, reference, reference_index, elapsed):
         return torch.where(valid, logits, torch.inf).argmin(-1)
@@ -292,7 +294,7 @@ class LeastLikely(CenterParadigm):
 class PredictOnce(OthersParadigm):
     """A new other-agent paradigm (single's declarations under another name)."""
 
-    name, uses_predictor, repredicts = "predict_once", True, False
+    uses_predictor, repredicts = True, False
 
 
 def test_a_new_center_paradigm_is_one_small_subclass(cfg):
@@ -354,16 +356,16 @@ def test_single_predicts_once_and_stepwise_once_per_virtual_step(cfg, others):
     sim = make_sim(cfg, PerfectTracking(), others, predictor=predictor)
     out = sim(scene, center, cand, valid)
     R, P = sim.n_replans, sim.period
-    assert predictor.calls == (1 if others.name == "single" else R) == sim.stats["predictor_calls"]
+    assert predictor.calls == (R if others.repredicts else 1) == sim.stats["predictor_calls"]
     # Until the first re-plan every agent follows the t=0 prediction (made once, shared by the branches);
     # single keeps following it for the whole horizon.
     pred, index, ok = _prediction(cfg, predictor.inner, scene, center)
     found = [(k, n) for k, n in enumerate(index[0].tolist()) if n >= 0]
     assert sorted(n for _, n in found) == [0, 2] and ok[0, [k for k, _ in found]].all()
-    upto = T if others.name == "single" else P
+    upto = P if others.repredicts else T
     for k, n in found:
         torch.testing.assert_close(out["agents"][:, :, n, :upto, :2], pred[:, None, k, :upto, :2].expand(-1, 6, -1, -1))
-    if others.name == "stepwise":
+    if others.repredicts:
         # The re-prediction at frame P from branch 3's own virtual state drives its next frames.
         b, g = 0, 3
         hist = torch.cat([scene.agents[b], out["agents"][b, g]], dim=-2)[:, P:P + H]
@@ -382,7 +384,7 @@ def test_agents_beyond_the_predictor_neighbours_fall_back_to_constant_action(cfg
     model.n_neighbors = 1
     predictor = Predictor.from_cfg(model)
     scene = batch(road_scene(QUIET))
-    sim = ForwardSimulator(PerfectTracking(), StepwisePrediction(), None, predictor, RewardModel("dense"), model)
+    sim = ForwardSimulator(PerfectTracking(), StepwisePrediction(), None, predictor, DenseRewardModel(), model)
     cand = straight_candidates(0.0, 0.0, MODE_V, MODE_Y)[None]
     out = sim(scene, torch.ones(1, dtype=torch.long), cand, torch.ones(1, 6, dtype=torch.bool))
     assert (out["fallback"] == 1).all()  # 2 other agents, K = 1
@@ -411,7 +413,7 @@ def test_driving_into_a_stopped_vehicle_flags_the_collision_frame_and_freezes(cf
     stopped = [(-80.0, 4.0, 0.0, 10.0, 0.0, 0.0), (0.0, 0.0, 0.0, 10.0, 0.0, 0.0), (30.3, 0.0, 0.0, 0.0, 0.0, 0.0)]
     scene = batch(road_scene(stopped))
     cand = straight_candidates(0.0, 0.0, [10.0], [0.0])[None]
-    reward = RewardModel("dense")
+    reward = DenseRewardModel()
     sim = make_sim(cfg, PerfectTracking(), ConstantAction())
     out = sim(scene, torch.ones(1, dtype=torch.long), cand, torch.ones(1, 1, dtype=torch.bool))
     hit = out["collision"][0, 0]
@@ -442,7 +444,7 @@ def test_driving_off_the_road_flags_offroad_from_the_right_frame(cfg):
 def test_reward_on_a_lane_centred_rollout_matches_a_hand_computation(cfg):
     scene, center, cand, valid = quiet_inputs(1)
     cand = straight_candidates(0.0, 0.0, [10.0], [0.0])[None]  # lane 0 at the current 10 m/s
-    reward = RewardModel("dense")
+    reward = DenseRewardModel()
     out = make_sim(cfg, PerfectTracking(), ConstantAction())(scene, center, cand, valid[:, :1])
     f = torch.tensor
     per_step = sum(dense_terms(f(10.0), f(0.0), f(0.0), f(0.0), f(0.0), f(30.0), f(False), f(False)).values())
@@ -498,7 +500,7 @@ def test_batched_results_equal_per_branch_results(cfg, real_states, center, othe
     scene, centre = real_states
     scene = scene.apply(lambda x: x.double() if x.is_floating_point() else x)
     # 2 s, 2 states x 3 branches keep the loop short (4 virtual steps)
-    sim = ForwardSimulator(center, others, planner, predictor, RewardModel("dense"), cfg.model, horizon_s=2.0)
+    sim = ForwardSimulator(center, others, planner, predictor, DenseRewardModel(), cfg.model, horizon_s=2.0)
     cand, _, valid = sim.plan(scene, centre)
     cand, valid = cand[:, :3], valid[:, :3]
     batched = sim(scene, centre, cand, valid)
@@ -532,15 +534,27 @@ def test_straight_lanes_keep_the_lane_geometry(real_states):
 
 
 def test_from_cfg_builds_every_paradigm_pair(cfg):
-    from hydra.utils import instantiate
+    from hydra.utils import get_class, instantiate
 
-    names = {"perfect_tracking": PerfectTracking, "trajectory_tracking": TrajectoryTracking,
-             "max_likelihood": MaxLikelihood, "mode_consistent": ModeConsistent, "aligned": Aligned}
-    for rollout, cls in names.items():
-        for others in ("constant_action", "single", "stepwise"):
-            c = compose([f"rollout={rollout}", f"others={others}"])
+    from forsim.config import group_choices
+
+    # every pair of the config groups (a new paradigm is built here without editing a list)
+    assert {"perfect_tracking", "trajectory_tracking", "max_likelihood", "mode_consistent",
+            "aligned"} <= set(group_choices("rollout"))
+    assert {"constant_action", "single", "stepwise"} <= set(group_choices("others"))
+    others_nodes = {o: compose([f"others={o}"]).others for o in group_choices("others")}
+    for rollout in group_choices("rollout"):
+        composed = compose([f"rollout={rollout}"])  # each choice composed once; the pairs are merged from them
+        for others, node in others_nodes.items():
+            c = copy.deepcopy(composed)
+            with open_dict(c):
+                c.others = node
+            cls = get_class(c.rollout._target_)
             sim = ForwardSimulator.from_cfg(c, nn.Identity(), nn.Identity())
-            assert isinstance(sim.center, cls) and sim.others.name == others
+            assert type(sim.center) is cls and type(sim.others) is get_class(c.others._target_)
+            assert sim.center.name == rollout and sim.others.name == others
+            # the name is the config's: no class repeats its YAML's name
+            assert not hasattr(cls, "name") and not hasattr(type(sim.others), "name")
             assert (sim.frames, sim.period, sim.n_replans) == (40, 5, 8)
             assert instantiate(c.reward).gamma == sim.reward.gamma
     with pytest.raises(ValueError, match="replan_period"):

@@ -45,6 +45,7 @@ def copy_of(src: Path, dst: Path) -> Path:
     return dst
 
 
+@pytest.mark.slow
 def test_a_finished_folder_refuses_another_config_and_stays_as_it_was(finished_il, cache_dir, tmp_path):
     cwd = copy_of(finished_il, tmp_path)
     before = snapshot(cwd / "run")
@@ -55,10 +56,11 @@ def test_a_finished_folder_refuses_another_config_and_stays_as_it_was(finished_i
     assert snapshot(cwd / "run") == before  # .hydra/ and run.log included: the folder is untouched
     # A bad value is rejected before the folder is touched too.
     res = cli("algo=il", "budget=tiny", "model.horizon=0", f"cache_dir={cache_dir}", "hydra.run.dir=run", cwd=cwd)
-    assert res.returncode == 2 and "model.horizon=0 must be > 0" in res.stdout + res.stderr
+    assert res.returncode == 2 and "model.horizon=0 must be a whole number (>= 1)" in res.stdout + res.stderr
     assert snapshot(cwd / "run") == before
 
 
+@pytest.mark.slow
 def test_the_same_config_is_reported_complete(finished_il, cache_dir, tmp_path):
     cwd = copy_of(finished_il, tmp_path)
     metrics = (cwd / "run" / "metrics.csv").read_bytes()
@@ -68,6 +70,7 @@ def test_the_same_config_is_reported_complete(finished_il, cache_dir, tmp_path):
     assert not list((cwd / "run").glob(".hydra-pending-*"))
 
 
+@pytest.mark.slow
 def test_an_unfinished_folder_refuses_another_config(finished_il, cache_dir, tmp_path):
     cwd = copy_of(finished_il, tmp_path)
     run = cwd / "run"
@@ -78,6 +81,7 @@ def test_an_unfinished_folder_refuses_another_config(finished_il, cache_dir, tmp
     assert snapshot(run) == before
 
 
+@pytest.mark.slow
 def test_an_empty_metrics_file_is_not_complete(finished_il, cache_dir, tmp_path):
     cwd = copy_of(finished_il, tmp_path)
     good = pd.read_csv(cwd / "run" / "metrics.csv")
@@ -98,6 +102,7 @@ def test_is_complete_names_what_is_missing(tmp_path):
     assert is_complete(tmp_path, ["CPK"], ["algo"]) == (True, "")
 
 
+@pytest.mark.slow
 def test_two_processes_on_one_folder(tmp_path, cache_dir):
     run = tmp_path / "run"
     with open_run(run, log_file=False):
@@ -125,6 +130,7 @@ def test_a_dead_holder_is_taken_over_with_a_warning(tmp_path, caplog):
     assert f"taking over the lock of process {dead.pid}" in caplog.text
 
 
+@pytest.mark.slow
 def test_failed_then_fixed_sweep_job_and_the_sweep_exit_code(tmp_path, cache_dir):
     args = ["-m", "algo=il", "budget=tiny", f"cache_dir={cache_dir}", "hydra.sweep.dir=sweep",
             "hydra.sweep.subdir=job${hydra.job.num}", "seed=-1,0", "hydra/launcher=basic"]
@@ -140,10 +146,11 @@ def test_failed_then_fixed_sweep_job_and_the_sweep_exit_code(tmp_path, cache_dir
 
 
 @pytest.mark.parametrize(("override", "message"), [
-    ("seed=-5", "seed=-5 must be a whole number >= 0"),
+    ("seed=-5", "seed=-5 must be a whole number (>= 0)"),
     ("pretrain_checkpoint=/no/such/file.pt", "pretrain_checkpoint=/no/such/file.pt: no such file"),
     ("+budget.finetune.nonsense=1", "budget.finetune.nonsense: added with '+', but no code reads it"),
 ])
+@pytest.mark.slow
 def test_bad_values_exit_2_before_any_stage(override, message, tmp_path, cache_dir):
     res = cli("algo=il", "budget=tiny", override, f"cache_dir={cache_dir}", "hydra.run.dir=run", cwd=tmp_path,
               timeout=120)
@@ -156,6 +163,7 @@ def test_bad_values_exit_2_before_any_stage(override, message, tmp_path, cache_d
     (["experiment=no_such_preset"], "experiment/no_such_preset", "forsim"),
     (["-m", "sweep=no_such_sweep"], "sweep/no_such_sweep", "main"),
 ])
+@pytest.mark.slow
 def test_unknown_presets_and_sweeps_list_the_valid_ones(args, missing, listed, tmp_path):
     res = cli(*args, cwd=tmp_path, timeout=120)
     assert res.returncode != 0
@@ -186,6 +194,7 @@ def test_a_full_disk_is_named_and_loses_nothing(tmp_path, monkeypatch):
     assert path.read_bytes() == b"the last good checkpoint"
 
 
+@pytest.mark.slow
 def test_a_full_disk_during_a_run_exits_with_the_message(tmp_path, cache_dir):
     """The CLI turns a full disk into a one-line error naming the file (exit 1), not a traceback."""
     script = tmp_path / "full.py"
@@ -208,7 +217,7 @@ def test_a_full_disk_during_a_run_exits_with_the_message(tmp_path, cache_dir):
     out = res.stdout + res.stderr
     assert res.returncode == 1 and "disk full while writing" in out and "metrics.csv" in out
     assert "Traceback" not in out
-    assert (tmp_path / "run" / "eval_log.csv.gz").exists() and not (tmp_path / "run" / "metrics.csv").exists()
+    assert (tmp_path / "run" / "eval_log.parquet").exists() and not (tmp_path / "run" / "metrics.csv").exists()
 
 
 def test_config_differences_lead_with_the_choices():
@@ -218,6 +227,7 @@ def test_config_differences_lead_with_the_choices():
                                         "algo.lr: 1.0 (recorded) != 2.0 (this command)"]
 
 
+@pytest.mark.slow
 def test_a_fresh_start_drops_a_killed_attempts_scalars(cache_dir, tiny_pretrained, tmp_path):
     from forsim.finetune import FineTuner
 

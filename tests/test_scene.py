@@ -168,6 +168,7 @@ def test_highway_closest_lane_and_on_road_match_highway_env():
     assert 0.2 < ref_on.mean() < 0.9  # the sample covers both answers
 
 
+@pytest.mark.slow
 def test_merge_closest_lane_and_on_road_match_highway_env():
     world = whole_map("merge")
     scene = world.scene()
@@ -192,6 +193,7 @@ def test_merge_closest_lane_and_on_road_match_highway_env():
     assert sum(k == ramp for k in keys) > 100  # the ramp is well covered
 
 
+@pytest.mark.slow
 def test_merge_lane_coordinates_on_straight_and_sine_lanes():
     world = whole_map("merge")
     scene = world.scene()

@@ -9,9 +9,8 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from forsim.config import group_choices, sweep_names
-from forsim.metrics import run_identity
-from forsim.rows import ROWS, presets_of, row_of
+from forsim.config import compose, group_choices, sweep_names
+from forsim.rows import ROWS, presets_of, row_of, run_identity
 
 from .conftest import compose_cfg
 
@@ -52,19 +51,29 @@ ALL = ["I", "II", "III"]
 @pytest.mark.parametrize(("sweep", "presets"), [
     ("main", presets_of(["I"])), ("center", presets_of(["II"])), ("others", presets_of(["III"])),
     ("ablations", presets_of(ALL, ablation=True)), ("all", presets_of(ALL) + presets_of(ALL, ablation=True))])
-def test_sweep_composes(sweep, presets, tmp_path):
-    res = cli(f"sweep={sweep}", "--cfg", "hydra", cwd=tmp_path)
-    assert res.returncode == 0, res.stderr
-    params = OmegaConf.create(res.stdout).hydra.sweeper.params
+def test_sweep_composes(sweep, presets):
+    """In-process: the sweep's parameters are its tables' presets x 3 seeds (each preset composes:
+    test_row_preset_selects_the_row_choices)."""
+    params = compose([f"sweep={sweep}"], return_hydra_config=True).hydra.sweeper.params
+    _assert_presets_x_3_seeds(params, presets)
+
+
+def _assert_presets_x_3_seeds(params, presets) -> None:
     n = 1
     for value in params.values():
         n *= len(str(value).split(","))
     assert str(params.experiment).split(",") == presets
     assert n == 3 * len(presets)
-    for choice in str(params.experiment).split(","):
-        compose_cfg(f"experiment={choice}")
 
 
+@pytest.mark.slow
+def test_the_command_line_prints_a_sweeps_parameters(tmp_path):
+    res = cli("sweep=main", "--cfg", "hydra", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    _assert_presets_x_3_seeds(OmegaConf.create(res.stdout).hydra.sweeper.params, presets_of(["I"]))
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
 def test_two_job_tiny_sweep_runs_and_rerun_skips_finished(launcher, tmp_path, cache_dir):
     """Two jobs of a sweep run side by side and a rerun skips them; under joblib a third job (seed=-1) fails its

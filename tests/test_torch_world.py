@@ -35,6 +35,7 @@ def _torch_positions(tw: TorchWorld, env: int, ids: list[int]) -> np.ndarray:
     return torch.stack([tw.traffic.x[env, ids], tw.traffic.y[env, ids]], -1).numpy()
 
 
+@pytest.mark.slow
 def test_one_idm_vehicle_changing_lane_follows_highway_env_for_20_s():
     """(a) The AV alone, started 3 m off its lane with a heading error, targets the next lane: IDM towards its
     target speed and the lateral controller, 200 frames, positions within 1e-4 m of highway-env's."""
@@ -74,6 +75,7 @@ def _random_road_state(rng: np.random.Generator, road: Road) -> list[IDMVehicle]
     return vehicles
 
 
+@pytest.mark.slow
 def test_mobil_decides_as_highway_env_on_1000_random_states():
     """(b) For 1,000 random states, a random vehicle's MOBIL verdict on each side lane equals ``IDMVehicle.mobil``."""
     rng = np.random.default_rng(0)
@@ -133,6 +135,7 @@ def _frame_errors(tw: TorchWorld, worlds: list[World]) -> list[float]:
     return errors
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("drive_into_av", [False, True])
 def test_whole_highway_env_episodes_from_the_same_seed(drive_into_av: bool):
     """(c) Reset from a highway-env seed gives highway-env's initial state (spawning, IDM exponents, timers, target
@@ -238,6 +241,7 @@ def _drive_merger_into_obstacle(world: World, e: int, acc, steer, override) -> d
     return {n: control}
 
 
+@pytest.mark.slow
 def test_whole_merge_episodes_from_the_same_seed():
     """(c) on the merge: reset from a highway-env seed gives ``MergeGenericEnv``'s initial state (the AV, the tried
     spawns, the merging vehicle; lanes, timers, target speeds), and every trajectory stays within 1e-3 m of
@@ -261,11 +265,12 @@ def test_whole_merge_episodes_from_the_same_seed():
     assert merger[1].crashed and not worlds[1].av.crashed
 
 
+@pytest.mark.slow
 def test_every_drawn_merge_road_fits_the_worlds_tables():
     """demos=human draws each merge's lanes and ramp position: 200 episodes' roads (a sine lane's length may round
     just past 80 m, one table point more) reset into one world's lane slots and tables, the obstacle at the end of
     each acceleration lane."""
-    from forsim.config import to_plain
+    from forsim.plain import to_plain
 
     cfg = compose_cfg("env=merge", "demos=human")
     tw = TorchWorld(cfg.env, batch=50, domain=to_plain(cfg.demos), duration=1.0)
@@ -327,6 +332,7 @@ def _batched_env(overrides: tuple[str, ...], batch: int, **kwargs):
     return make_batched_env(compose_cfg(*overrides, "world=torch", "world.dtype=float64"), batch=batch, **kwargs)
 
 
+@pytest.mark.slow
 def test_batched_env_passes_torchrl_checks_and_is_traffic_env_world_by_world():
     """BatchedTrafficEnv on seed s, world 0, gives TrafficEnv's observations, CBV slots, rewards and dones on s."""
     from torchrl.envs.utils import check_env_specs, step_mdp
@@ -352,6 +358,7 @@ def test_batched_env_passes_torchrl_checks_and_is_traffic_env_world_by_world():
         td, btd = single.maybe_reset(step_mdp(td)), batched.maybe_reset(step_mdp(btd))
 
 
+@pytest.mark.slow
 def test_batched_evaluation_logs_what_highway_env_evaluation_logs():
     """The evaluation on world=torch (2 worlds, 3 episodes: a world takes the next seed when its episode ends) writes
     the per-tick log highway-env's evaluation writes on the same seeds, row for row (float64 world)."""
@@ -415,6 +422,7 @@ def test_batched_cbv_selection_is_cbv_selectors_world_by_world():
         assert slots[e].tolist() == one.slots.tolist(), e
 
 
+@pytest.mark.slow
 def test_torchrl_collector_collects_from_every_world_at_once():
     """A TorchRL Collector on BatchedTrafficEnv: batches [E, steps], each world resetting on its own when its
     episode ends (3 s episodes, 8 decision steps of 0.5 s: one reset per world)."""
@@ -437,14 +445,15 @@ def test_torchrl_collector_collects_from_every_world_at_once():
     assert batch["agents", "mask"].any()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("env", "demos"), [("highway", "matched"), ("highway", "human"), ("merge", "human")])
 def test_driving_logs_built_on_the_batched_world_are_highway_envs(env: str, demos: str):
     """The driving logs on world=torch: 3 episodes played 2 at a time give build_demos' logs (float64 world), for the
     world's own drivers and for demos=human's drawn roads (highway: 2-5 lanes, 10-40 vehicles; merge: 1 or 3 lanes,
     the ramp after 80-220 m) and drivers (parameters, reaction times, lane wander); the logs' cache key names the
     world that built them."""
-    from forsim.config import to_plain
     from forsim.demos import batched_episode_logs, batched_logs, build_demos, demos_key, join_episodes
+    from forsim.plain import to_plain
 
     cfg = compose_cfg(f"env={env}", f"demos={demos}", "world=highway_env")
     domain = to_plain(cfg.demos)
@@ -465,6 +474,7 @@ def test_driving_logs_built_on_the_batched_world_are_highway_envs(env: str, demo
     assert "world" not in demos_key(cfg)
 
 
+@pytest.mark.slow
 def test_fine_tuning_collects_from_several_worlds_at_once(tiny_pretrained, cache_dir, tmp_path, one_thread):
     """world=torch: an iteration collects budget.finetune.torch_worlds windows side by side; each row's step indexes
     the concatenated steps, whose scene holds the row's CBV; the group advantages come from one forward simulation."""

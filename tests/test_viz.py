@@ -73,6 +73,7 @@ def world_state(tiny_cfg):
     return world.scene()
 
 
+@pytest.mark.slow
 def test_plot_paradigms_on_a_real_state(tiny_cfg, world_state, tmp_path, one_thread):
     from forsim.models.planner import Planner
     from forsim.models.predictor import Predictor
@@ -96,6 +97,7 @@ def test_episode_gif(tiny_cfg, tmp_path, one_thread):
         assert im.size == (900, 220)
 
 
+@pytest.mark.slow
 def test_paradigms_command_picks_a_driving_log_state(tiny_cfg, tiny_logs, tiny_pretrained, tmp_path, one_thread):
     from forsim.viz import paradigms_command, pick_states
 
