@@ -370,6 +370,12 @@ NEEDS = {"rift": {Need.GROUP_ADVANTAGE}, "grpo": {Need.GROUP_ADVANTAGE, Need.REF
          "rs": {Need.RETURNS, Need.TEACHER}, "il": set()}
 
 
+def test_every_fine_tuning_algo_has_its_expected_needs_here():
+    """A new algo of conf/algo fails here until its expected needs are written into NEEDS (the specification
+    the next test checks its loss and config against)."""
+    assert set(fine_tuning_algos()) | {"il"} == set(NEEDS)
+
+
 @pytest.mark.parametrize("algo", sorted(NEEDS))
 def test_each_loss_declares_what_the_trainer_adds(algo):
     """What the trainer computes for a loss comes from the loss's declaration, and the config agrees with

@@ -14,6 +14,8 @@ from forsim.config import compose
 from forsim.envs.cbv import FREE, CBVSelector, criticality, eligible
 from forsim.envs.highway import TrafficEnv, constant_velocity_action, make_env
 
+from .conftest import junctions, scenarios
+
 # ---------------------------------------------------------------------------------------------------------
 # CBV selection (pure arrays). The AV sits at the origin heading +x at 25 m/s; lanes are 4 m wide.
 
@@ -138,7 +140,7 @@ def _lane_plan(env: TrafficEnv, speed: dict[int, float]) -> torch.Tensor:
     return plan
 
 
-@pytest.mark.parametrize("scenario", ["highway", "merge"])
+@pytest.mark.parametrize("scenario", [s for s in scenarios() if s not in junctions()])  # junctions: test_junctions
 def test_check_env_specs(scenario):
     env = _env(scenario, "env.highway.vehicles_count=6")
     check_env_specs(env, seed=0, break_when_any_done="both")

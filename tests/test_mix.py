@@ -17,6 +17,7 @@ from forsim.envs.mix import MixedWorld, scenario_configs, scenario_of, scene_sha
 from forsim.envs.world import World
 from forsim.features import featurize
 
+from .conftest import junctions, scenarios
 from .test_metrics import track
 
 Z = 4.0  # standard errors: a frequency test that fails by chance about once in 15,000 runs
@@ -61,12 +62,12 @@ def test_a_mixed_world_plays_each_scenario_as_its_own_world_does(mix_cfg):
         assert scene.lanes.shape == (L, P, 2) and scene.agents.shape[-3:-1] == (N, H)
         assert torch.equal(scene.lanes[:, :p], alone.lanes) and not scene.lane_point_valid[:, p:].any()
         assert torch.equal(scene.agents, alone.agents) and torch.equal(scene.agent_route, alone.agent_route)
-        assert mixed.cbv_routes == (name in ("roundabout", "intersection"))
+        assert mixed.cbv_routes == (name in junctions())
         seen[name] = scene
-        if len(seen) == 4:
+        if len(seen) == len(scenarios()):
             break
-    assert set(seen) == {"highway", "merge", "roundabout", "intersection"}
-    assert torch.stack(list(seen.values())).batch_size == (4,)  # scenes of every scenario stack
+    assert set(seen) == set(scenarios())  # every scenario of conf/env, each drawn by some seed
+    assert torch.stack(list(seen.values())).batch_size == (len(seen),)  # scenes of every scenario stack
 
 
 @pytest.mark.parametrize("override, message", [
@@ -83,7 +84,7 @@ def test_a_weight_for_no_scenario_and_all_zero_weights_are_refused():
     cfg = compose(["env=mix", "++env.mix.carla=1.0"])
     with pytest.raises(ConfigError, match="env.mix.carla: no such scenario"):
         validate(cfg)
-    zeros = [f"env.mix.{k}=0" for k in ("highway", "merge", "roundabout", "intersection")]
+    zeros = [f"env.mix.{k}=0" for k in scenarios()]
     with pytest.raises(ConfigError, match="the weights sum to 0"):
         validate(compose(["env=mix", *zeros]))
 
