@@ -42,8 +42,8 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from forsim.budget import stage_problems
-from forsim.cache import CorruptCacheError, cached, config_hash
+from forsim.budget import SEED_OFFSETS, SEED_STRIDE, SEEDS_PER_KIND, stage_problems
+from forsim.cache import CorruptCacheError, cached, config_hash, entry_path
 from forsim.checks import check
 from forsim.envs.mix import make_world, scene_shape
 from forsim.envs.world import World
@@ -55,12 +55,9 @@ log = logging.getLogger(__name__)
 # Bump when the logs' content or layout changes: old cache files then fail to load. 2: Scene.lane_branches;
 # 3: no U-turn successors at the intersection's outer nodes; 4: Scene.agent_route, the road draws per scenario.
 DEMOS_VERSION = 4
-SEED_STRIDE = 1_000_000  # seeds of one cfg.seed: [seed * STRIDE, (seed + 1) * STRIDE)
-# Within that range: training seeds (driving logs, then collection) from 0, the probe set's from
-# PROBE_OFFSET, evaluation's from EVAL_OFFSET.
-SEED_OFFSETS = {"train": 0, "probe": 400_000, "eval": 500_000}
+# The seed ranges of a run seed (forsim.budget, where the config check reads them): training seeds (driving logs,
+# then collection), the probe set's, evaluation's.
 EVAL_OFFSET = SEED_OFFSETS["eval"]
-SEEDS_PER_KIND = {"train": 400_000, "probe": 100_000, "eval": 500_000}
 
 
 def episode_seeds(kind: str, seed: int, n: int) -> list[int]:
@@ -302,8 +299,14 @@ def world_logs(cfg: Any, seeds: Sequence[int], duration: float, domain: Any = No
                        workers=process_workers(cfg, len(seeds)))
 
 
+def demos_entry(cfg: Any) -> str:
+    """The logs' cache entry, relative to each layer of ``cfg.cache_dir``: ``demos/<hash of demos_key>.pt``."""
+    return f"demos/{config_hash(demos_key(cfg))}.pt"
+
+
 def demos_path(cfg: Any) -> Path:
-    return Path(cfg.cache_dir) / "demos" / f"{config_hash(demos_key(cfg))}.pt"
+    """The logs' file: in the first layer of ``cfg.cache_dir`` that has it, else in the first layer."""
+    return entry_path(cfg.cache_dir, demos_entry(cfg))
 
 
 def save_demos(logs: TensorDict, path: Path, key: dict) -> None:
@@ -377,24 +380,25 @@ def process_workers(cfg: Any, episodes: int) -> int:
 
 def load_or_build_demos(cfg: Any, progress: bool = True) -> TensorDict:
     """The driving logs for ``cfg`` (``env``, ``demos``, ``budget.demos``, ``model.horizon``, ``seed``), from
-    ``<cache_dir>/demos/<hash>.pt`` if a good file is there, else built (training seeds of
-    ``episode_seeds("train", cfg.seed, episodes)``) and cached."""
+    ``<cache_dir>/demos/<hash>.pt`` if a good file is there (in any layer of ``cache_dir``), else built (training
+    seeds of ``episode_seeds("train", cfg.seed, episodes)``) and cached (in its first writable layer)."""
     check(stage_problems("demos", cfg.budget.demos))
     key = demos_key(cfg)
     demos = key["demos"]
 
-    def build() -> TensorDict:
+    def build(_target: Path) -> TensorDict:
         seeds = episode_seeds("train", key["seed"], int(demos["episodes"]))
         log.info("building driving logs (demos=%s): %d episodes of %.0f s", key["domain"]["name"], len(seeds),
                  demos["duration"])
         return world_logs(cfg, seeds, float(demos["duration"]), key["domain"], progress)
 
     return cached(
-        demos_path(cfg),
+        demos_entry(cfg),
         build=build,
         save=lambda logs, path: save_demos(logs, path, key),
         load=lambda path: load_demos(path, key),
         what="driving logs",
+        cache_dir=cfg.cache_dir,
     )
 
 

@@ -14,7 +14,8 @@ split into training and held-out episodes; training stops early when the held-ou
 improving, and keeps the best weights.
 
 The result is cached like the logs (``<cache_dir>/pretrain/<hash>.pt``, keyed by the config that
-makes it, atomic, file-locked): every fine-tuning run of a sweep with the same seed reuses it.
+makes it, atomic, file-locked, in layers: ``forsim.cache``): every fine-tuning run of a sweep with the same
+seed reuses it.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
 from forsim.budget import stage_problems
-from forsim.cache import CorruptCacheError, cached, config_hash
+from forsim.cache import CorruptCacheError, cached, config_hash, entry_path
 from forsim.checks import check
 from forsim.config import CONFIG_NAME, CONFIG_PATH, register, validate
 from forsim.demos import demos_key, load_or_build_demos
@@ -353,8 +354,14 @@ def pretrain_key(cfg: DictConfig) -> dict:
             "pretrain": OmegaConf.to_container(cfg.budget.pretrain, resolve=True)}
 
 
+def pretrain_entry(cfg: DictConfig) -> str:
+    """The cache entry, relative to each layer of ``cfg.cache_dir``: ``pretrain/<hash of pretrain_key>.pt``."""
+    return f"pretrain/{config_hash(pretrain_key(cfg))}.pt"
+
+
 def pretrain_path(cfg: DictConfig) -> Path:
-    return Path(cfg.cache_dir) / "pretrain" / f"{config_hash(pretrain_key(cfg))}.pt"
+    """The weights' file: in the first layer of ``cfg.cache_dir`` that has it, else in the first layer."""
+    return entry_path(cfg.cache_dir, pretrain_entry(cfg))
 
 
 def save_checkpoint(result: Pretrained, path: Path, cfg_model) -> None:
@@ -400,17 +407,16 @@ def load_or_pretrain(cfg: DictConfig, logs: TensorDict | None = None, progress: 
     dt = float(cfg.env.dt)
     if cfg.get("pretrain_checkpoint"):
         return load_checkpoint(cfg.pretrain_checkpoint, cfg.model, dt).to(run_device(cfg))
-    path = pretrain_path(cfg)
 
-    def build() -> Pretrained:
+    def build(target: Path) -> Pretrained:
         data = logs if logs is not None else load_or_build_demos(cfg, progress=progress)
-        log_dir = path.with_suffix("")
+        log_dir = target.with_suffix("")  # the training logs, beside the entry
         shutil.rmtree(log_dir, ignore_errors=True)  # a rebuild (of a corrupt entry) starts its own logs
         return train(cfg, data, log_dir=log_dir, progress=progress)
 
-    return cached(path, build=build, save=lambda r, tmp: save_checkpoint(r, tmp, cfg.model),
-                  load=lambda p: load_checkpoint(p, cfg.model, dt),
-                  what="pre-trained planner and predictor").to(run_device(cfg))
+    return cached(pretrain_entry(cfg), build=build, save=lambda r, tmp: save_checkpoint(r, tmp, cfg.model),
+                  load=lambda p: load_checkpoint(p, cfg.model, dt), what="pre-trained planner and predictor",
+                  cache_dir=cfg.cache_dir).to(run_device(cfg))
 
 
 def format_metrics(metrics: dict) -> str:

@@ -35,7 +35,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from forsim.cache import cached, config_hash
+from forsim.cache import cached, config_hash, entry_path
 from forsim.checks import check
 from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds, world_key
 from forsim.device import run_device
@@ -163,8 +163,14 @@ def frea_budget(cfg: Any) -> dict:
     return budget
 
 
+def feasibility_entry(cfg: Any) -> str:
+    """The model's cache entry, relative to each layer of ``cfg.cache_dir``."""
+    return f"feasibility/{config_hash(feasibility_key(cfg))}.pt"
+
+
 def feasibility_path(cfg: Any) -> Path:
-    return Path(cfg.cache_dir) / "feasibility" / f"{config_hash(feasibility_key(cfg))}.pt"
+    """The model's file: in the first layer of ``cfg.cache_dir`` that has it, else in the first layer."""
+    return entry_path(cfg.cache_dir, feasibility_entry(cfg))
 
 
 def data_seed(cfg: Any) -> int:
@@ -265,10 +271,9 @@ def feasibility_stage(cfg: Any, progress: bool = True) -> FeasibilityModel:
     """Stage 1 of ``algo=frea``: the feasibility model of ``cfg`` (cached at
     ``<cache_dir>/feasibility/<hash>.pt``, keyed by :func:`feasibility_key`; an entry whose recorded key
     is another config's is moved aside and rebuilt, with a warning naming the keys that differ)."""
-    path = feasibility_path(cfg)
     key = feasibility_key(cfg)
 
-    def build() -> dict:
+    def build(_target: Path) -> dict:
         data = collect_transitions(cfg, progress)
         model, losses = train_feasibility(cfg, data, progress)
         info = {**_describe(model, data), **losses}
@@ -284,7 +289,8 @@ def feasibility_stage(cfg: Any, progress: bool = True) -> FeasibilityModel:
             raise FeasibilityCacheMismatch(f"made for another config (differs in: {', '.join(differ)})")
         return entry
 
-    entry = cached(path, build, save=lambda e, p: torch.save(e, p), load=load, what="feasibility model")
+    entry = cached(feasibility_entry(cfg), build, save=lambda e, p: torch.save(e, p), load=load,
+                   what="feasibility model", cache_dir=cfg.cache_dir)
     model = FeasibilityModel(entry["state_dim"], entry["action_dim"], entry["hidden"])
     model.load_state_dict(entry["weights"])
     return model.to(run_device(cfg)).eval()
