@@ -2,7 +2,13 @@
 
 The runs are found as ``forsim.tables`` finds them (``forsim.tables.runs.find_runs``), a run belongs to
 every row of ``forsim.rows`` whose choices it matches, and runs of different ``env`` / ``budget`` are
-judged separately. Of several runs of one row and seed the first by path with a result is used.
+judged separately. Runs of different configs are never pooled: a row's runs are split into lines by their
+config as the tables split them (``forsim.tables.aggregate.lines_of``; every config key but the seed, the
+preset's name and ``forsim.tables.runs.NOT_RESULTS``; the context keys over the runs of the env and budget),
+and a claim is judged once per comparable choice of one line per row it names (lines that agree on every
+key both name, ``aggregate.comparable``), its key then followed by that config (``C1
+[algo.optimizer.lr=0.0003]``); where no choice is comparable it is not testable, naming the keys. Of several
+runs of one line and seed (the same config twice) the first by path with a result is used.
 
 The claims (``CLAIMS``), each a list of *parts*, a part one comparison of a metric of a row:
 
@@ -28,37 +34,46 @@ interval ``[low, high]`` (the pairs resampled within seeds). A part's verdict:
   supported if the observed value is 0 and its interval is ``[0, 0]`` (no blocked evaluation episode
   in any seed); contradicted if ``low > 0``; else inconclusive;
 - without an interval (no episode data, a seed with fewer than 2 paired episodes, no common episode):
-  inconclusive, with the reason.
+  inconclusive, with the reason;
+- a comparison whose metric is constant over every episode of both rows (``forsim.tables.stats.
+  constant_episodes``: e.g. an ORR of 0 everywhere on the highway): **not testable here (the metric is
+  constant)**, whatever its interval ([0, 0] would otherwise read as "contradicted").
 
-A claim is **contradicted** if any of its parts is, **supported** if all of them are, else
-**inconclusive**; it is **not testable (missing rows: ...)** where a row it names has no run with a
-result. "Lowest among" claims are tested pairwise against every other row of their table, so all of
-them must have runs.
+A claim is judged on its testable parts: **contradicted** if any of them is, **supported** if all of them
+are, else **inconclusive**, and its verdict names the parts that are not testable here; where no part is
+testable it is **not testable here (the metric is constant)**. It is **not testable (missing rows: ...)**
+where a row it names has no run with a result. "Lowest among" claims are tested pairwise against every
+other row of their table, so all of them must have runs.
 
 Writes ``claims.md`` (one section per env and budget: claim, verdict, each part's estimate, interval
-and verdict) to ``--out`` (default: the first folder) and prints it. Exits 1, writing nothing, where
-no run with a result is found.
+and verdict) to ``--out`` (default: the first folder; refused, exit 2, where that is a run folder or
+inside one: a run folder is its run's record, so a run folder given alone needs ``--out``) and prints it.
+Exits 1, writing nothing, where no run with a result is found.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
+import math
 import sys
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from forsim.cache import atomic_write
 from forsim.metrics import get_metric
 from forsim.rows import ROWS, Row, rows_of
-from forsim.tables.aggregate import one_per_seed
-from forsim.tables.runs import Run, find_runs
-from forsim.tables.stats import CONFIDENCE, Estimate, cell_interval, paired_difference
+from forsim.tables.aggregate import Line, comparable, context_keys, lines_of, one_per_seed
+from forsim.tables.runs import OutputInRunFolder, Run, find_runs, output_folder
+from forsim.tables.stats import CONFIDENCE, Estimate, cell_interval, constant_episodes, paired_difference
 
 log = logging.getLogger("forsim.claims")
 
 SUPPORTED, CONTRADICTED, INCONCLUSIVE = "supported", "contradicted", "inconclusive"
+CONSTANT = "not testable here (the metric is constant)"
+MAX_CHOICES = 4096  # choices of one line per row a claim is judged on, at most
 
 
 @dataclass(frozen=True)
@@ -74,10 +89,14 @@ class Part:
 
     @property
     def statistic(self) -> str:
+        return self.describe()
+
+    def describe(self, label: Callable[[Row], str] = lambda row: row.label) -> str:
+        """The statistic in words, each row named by ``label`` (a line's label where the rows have configs)."""
         if self.baseline is None:
-            return f"{self.metric} of {self.row.label}"
+            return f"{self.metric} of {label(self.row)}"
         factor = "" if self.factor == 1.0 else f"{self.factor:g} x "
-        return f"{self.metric}: {self.row.label} - {factor}{self.baseline.label}"
+        return f"{self.metric}: {label(self.row)} - {factor}{label(self.baseline)}"
 
     @property
     def rows(self) -> tuple[Row, ...]:
@@ -104,9 +123,11 @@ def _row(table: str, key: str) -> Row:
 
 
 def _lowest(table: str, key: str, metric: str) -> tuple[Part, ...]:
-    """``key``'s ``metric`` lower than every other row's of ``table``, pairwise."""
+    """``key``'s ``metric`` lower than every other paper row's of ``table``, pairwise (a reference row, one the
+    paper does not have, is not part of the paper's claim)."""
     best = _row(table, key)
-    return tuple(Part(metric, best, "lower", other) for other in rows_of(table) if other.key != key)
+    return tuple(Part(metric, best, "lower", other) for other in rows_of(table)
+                 if other.key != key and not other.reference)
 
 
 def _reward_claims() -> tuple[Claim, ...]:
@@ -157,9 +178,13 @@ def part_verdict(side: str, e: Estimate) -> str:
 
 
 def claim_verdict(verdicts: Sequence[str]) -> str:
-    if CONTRADICTED in verdicts:
+    """A claim's verdict from its parts' (see the module docstring): on the testable parts (not ``CONSTANT``)."""
+    testable = [v for v in verdicts if v != CONSTANT]
+    if verdicts and not testable:
+        return CONSTANT
+    if CONTRADICTED in testable:
         return CONTRADICTED
-    return SUPPORTED if verdicts and all(v == SUPPORTED for v in verdicts) else INCONCLUSIVE
+    return SUPPORTED if testable and all(v == SUPPORTED for v in testable) else INCONCLUSIVE
 
 
 @dataclass
@@ -168,16 +193,57 @@ class ClaimResult:
     verdict: str
     parts: list[tuple[Part, Estimate, str]]  # part, estimate, its verdict
     missing: list[Row]
+    lines: dict[tuple[str, str], Line] = field(default_factory=dict)  # (table, row key) -> the line judged
+    config: tuple[tuple[str, str], ...] = ()  # the configs of those lines, together
 
+    @property
+    def key(self) -> str:
+        """The claim's key, and the config it was judged on where its rows have one (``C1 [model.horizon=8]``)."""
+        return self.claim.key + (" [" + ", ".join(f"{k}={v}" for k, v in self.config) + "]" if self.config else "")
 
-def row_runs(row: Row, runs: Sequence[Run], warnings: list[str]) -> dict[int, Run]:
-    """The ok run of each seed of ``row`` among ``runs`` (one env and budget)."""
-    members = [r for r in runs if r.status != "skipped" and row.matches(r.identity())]
-    return {s: r for s, r in one_per_seed(row.key, members, warnings).items() if r.status == "ok"}
+    @property
+    def untestable(self) -> list[Part]:
+        return [p for p, _, v in self.parts if v == CONSTANT]
+
+    @property
+    def verdict_text(self) -> str:
+        """The verdict and, where some parts are not testable here, which."""
+        if not self.untestable:
+            return self.verdict
+        parts = "; ".join(self.label_part(p) for p in self.untestable)
+        return f"{self.verdict}: {parts}" if self.verdict == CONSTANT else f"{self.verdict}; {CONSTANT}: {parts}"
+
+    def label_part(self, part: Part) -> str:
+        return part.describe(lambda row: self.lines[_key(row)].label if _key(row) in self.lines else row.label)
 
 
 def _key(row: Row) -> tuple[str, str]:
     return row.table, row.key
+
+
+def row_lines(row: Row, runs: Sequence[Run], context: Sequence[str], warnings: list[str]
+              ) -> list[tuple[Line, dict[int, Run]]]:
+    """The lines of ``row`` among ``runs`` (one env and budget; ``lines_of``) with the ok run of each seed, those
+    with one."""
+    members = [r for r in runs if r.status != "skipped" and row.matches(r.identity())]
+    out = []
+    for line, line_runs in lines_of(row, members, context):
+        ok = {s: r for s, r in one_per_seed(line.key, line_runs, warnings).items() if r.status == "ok"}
+        out += [(line, ok)] if ok else []
+    return out
+
+
+def _shared_keys(lines: Mapping[tuple[str, str], Sequence[tuple[Line, dict[int, Run]]]]) -> str:
+    """The keys that lines of several rows name, with their values: why no choice of lines is comparable."""
+    values: dict[str, set[str]] = {}
+    named: dict[str, set[tuple[str, str]]] = {}
+    for row, found in lines.items():
+        for line, _ in found:
+            for k, v in line.config:
+                values.setdefault(k, set()).add(v)
+                named.setdefault(k, set()).add(row)
+    shared = [k for k in values if len(named[k]) > 1 and len(values[k]) > 1]
+    return ", ".join(f"{k}: {' / '.join(sorted(values[k]))}" for k in shared)
 
 
 def estimate(part: Part, runs: dict[tuple[str, str], dict[int, Run]]) -> Estimate:
@@ -188,18 +254,44 @@ def estimate(part: Part, runs: dict[tuple[str, str], dict[int, Run]]) -> Estimat
     return paired_difference(runs[_key(part.row)], runs[_key(part.baseline)], metric, part.factor)
 
 
-def judge(claim: Claim, runs: Sequence[Run], warnings: list[str]) -> ClaimResult:
-    """One claim over ``runs`` (one env and budget)."""
-    by_row = {_key(row): row_runs(row, runs, warnings) for row in claim.rows}
-    missing = [row for row in claim.rows if not by_row[_key(row)]]
+def judge_part(part: Part, runs: dict[tuple[str, str], dict[int, Run]]) -> tuple[Estimate, str]:
+    """The part's estimate and verdict: ``CONSTANT`` for a comparison whose metric is constant over every
+    episode of both rows, else ``part_verdict``."""
+    e = estimate(part, runs)
+    if part.baseline is not None and constant_episodes(
+            [*runs[_key(part.row)].values(), *runs[_key(part.baseline)].values()], get_metric(part.metric)):
+        return e, CONSTANT
+    return e, part_verdict(part.side, e)
+
+
+def judge(claim: Claim, runs: Sequence[Run], warnings: list[str], context: Sequence[str] | None = None
+          ) -> list[ClaimResult]:
+    """One claim over ``runs`` (one env and budget; ``context``: their context keys, ``aggregate.context_keys``):
+    one result per comparable choice of one line per row (see the module docstring)."""
+    if context is None:
+        context = context_keys([r for r in runs if r.status != "skipped"])
+    lines = {_key(row): row_lines(row, runs, context, warnings) for row in claim.rows}
+    missing = [row for row in claim.rows if not lines[_key(row)]]
     if missing:
-        return ClaimResult(claim, "not testable (missing rows: " + ", ".join(r.label for r in missing) + ")", [],
-                           missing)
-    parts = []
-    for part in claim.parts:
-        e = estimate(part, by_row)
-        parts.append((part, e, part_verdict(part.side, e)))
-    return ClaimResult(claim, claim_verdict([v for _, _, v in parts]), parts, [])
+        return [ClaimResult(claim, "not testable (missing rows: " + ", ".join(r.label for r in missing) + ")", [],
+                            missing)]
+    if (count := math.prod(len(found) for found in lines.values())) > MAX_CHOICES:
+        return [ClaimResult(claim, f"not testable ({count} choices of one config per row: more than {MAX_CHOICES}; "
+                                   "give the folders of fewer configs)", [], [])]
+    choices = [chosen for chosen in itertools.product(*lines.values())
+               if all(comparable(a, b) for (a, _), (b, _) in itertools.combinations(chosen, 2))]
+    if not choices:
+        return [ClaimResult(claim, "not testable (no choice of one config per row agrees on the keys they share: "
+                                   f"{_shared_keys(lines)})", [], [])]
+    out = []
+    for chosen in choices:
+        by_row = {_key(line.row): ok for line, ok in chosen}
+        config = dict(kv for line, _ in chosen for kv in line.config)
+        parts = [(part, *judge_part(part, by_row)) for part in claim.parts]
+        out.append(ClaimResult(claim, claim_verdict([v for _, _, v in parts]), parts, [],
+                               {_key(line.row): line for line, _ in chosen},
+                               tuple(sorted(config.items(), key=lambda kv: (not kv[0].endswith(".name"), kv[0])))))
+    return out
 
 
 @dataclass
@@ -218,17 +310,20 @@ def judge_all(runs: Sequence[Run], claims: Sequence[Claim] = CLAIMS) -> tuple[li
     for env, budget in sorted({(r.table_env, r.budget) for r in ok}, key=lambda k: (str(k[0]), str(k[1]))):
         members = [r for r in runs if (r.table_env, r.budget) == (env, budget)]
         seeds = sorted({r.seed for r in members if r.seed is not None and r.status == "ok"})
-        groups.append(ClaimGroup(env, budget, seeds, [judge(c, members, warnings) for c in claims]))
+        context = context_keys([r for r in members if r.status != "skipped"])
+        groups.append(ClaimGroup(env, budget, seeds, [res for c in claims for res in judge(c, members, warnings,
+                                                                                             context)]))
     return groups, list(dict.fromkeys(warnings))
 
 
 # --- claims.md -------------------------------------------------------------------------------------
 
 
-def _estimate_text(part: Part, e: Estimate) -> str:
+def _estimate_text(res: ClaimResult, part: Part, e: Estimate) -> str:
     d = get_metric(part.metric).decimals
     sign = "" if part.baseline is None else "+"
-    text = f"{part.statistic} = {e.value:{sign}.{d}f}" if e.value == e.value else f"{part.statistic}: no value"
+    statistic = res.label_part(part)
+    text = f"{statistic} = {e.value:{sign}.{d}f}" if e.value == e.value else f"{statistic}: no value"
     if e.has_interval:
         return text + f" [{e.low:{sign}.{d}f}, {e.high:{sign}.{d}f}]"
     return text + f" (no interval: {e.reason})"
@@ -240,18 +335,20 @@ def to_markdown(groups: Sequence[ClaimGroup]) -> str:
              f"evaluation episode seed), the mean over seeds, with its {CONFIDENCE:.0%} bootstrap interval "
              "(pairs resampled within seeds); claimed lower: supported if the interval is below 0, contradicted if "
              "it is at or above 0; higher: the mirror; a BR of 0: supported if the observed BR and its interval "
-             "are 0, contradicted if the interval is above 0; else, or without an interval, inconclusive. A claim "
-             "is contradicted if a part is, supported if all are, else inconclusive (python -m forsim.claims; "
-             "definitions in forsim/claims.py)."]
+             "are 0, contradicted if the interval is above 0; else, or without an interval, inconclusive; a "
+             "comparison whose metric is constant over every episode of both rows: not testable here. A claim is "
+             "judged on its testable parts: contradicted if a part is, supported if all are, else inconclusive; "
+             "runs of different configs are judged apart, the claim's key naming the config (python -m "
+             "forsim.claims; definitions in forsim/claims.py)."]
     for g in groups:
         where = ", ".join(x for x in (f"env={g.env}" if g.env else "", f"budget={g.budget}" if g.budget else "") if x)
         lines += ["", f"## {where} (seeds {', '.join(map(str, g.seeds))})", "", "| Claim | Verdict | Evidence |",
                   "|:--|:--|:--|"]
         for res in g.results:
-            evidence = "<br>".join(f"{_estimate_text(p, e)}: {v}" for p, e, v in res.parts) or "—"
-            verdict = f"**{res.verdict}**" if res.parts else _md_escape(res.verdict)
-            lines.append(_md_escape(f"| {res.claim.key}: {res.claim.text} | ") + verdict
-                         + _md_escape(f" | {evidence} |"))
+            evidence = "<br>".join(f"{_estimate_text(res, p, e)}: {v}" for p, e, v in res.parts) or "—"
+            verdict = (f"**{res.verdict}**" + _md_escape(res.verdict_text[len(res.verdict):]) if res.parts
+                       else _md_escape(res.verdict))
+            lines.append(_md_escape(f"| {res.key}: {res.claim.text} | ") + verdict + _md_escape(f" | {evidence} |"))
     return "\n".join(lines)
 
 
@@ -262,8 +359,10 @@ def _md_escape(text: str) -> str:
 
 def make_claims(folders: Sequence[str | Path], out: str | Path | None = None) -> tuple[str, list[ClaimGroup], Path]:
     """Judge every claim over the runs below ``folders`` and write ``claims.md`` to ``out`` (default: the
-    first folder). Raises ``LookupError`` (writing nothing) where no run has a result."""
+    first folder). Raises ``LookupError`` (writing nothing) where no run has a result, and
+    ``forsim.tables.runs.OutputInRunFolder`` where ``out`` (or the default) is a run folder or inside one."""
     runs = find_runs(folders)
+    where = output_folder(out, folders, runs)
     groups, warnings = judge_all(runs)
     for w in warnings:
         log.warning("%s", w)
@@ -271,7 +370,7 @@ def make_claims(folders: Sequence[str | Path], out: str | Path | None = None) ->
         where = ", ".join(str(f) for f in folders)
         raise LookupError(f"no run with a result (metrics.csv) below {where}")
     markdown = to_markdown(groups)
-    path = Path(out if out is not None else folders[0]) / "claims.md"
+    path = where / "claims.md"
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, lambda p: Path(p).write_text(markdown + "\n"))
     return markdown, groups, path
@@ -281,7 +380,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m forsim.claims",
                                      description="The paper's claims tested on paired differences (see forsim.claims).")
     parser.add_argument("folders", nargs="+", help="sweep folder(s) (or run folders) to search for runs")
-    parser.add_argument("--out", default=None, help="output folder for claims.md (default: the first folder)")
+    parser.add_argument("--out", default=None, help="output folder for claims.md (default: the first folder; never a "
+                                                    "run folder: give --out for a run folder given alone)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
@@ -289,6 +389,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except LookupError as err:
         print(f"python -m forsim.claims: nothing written: {err}", file=sys.stderr)
         return 1
+    except OutputInRunFolder as err:
+        print(f"python -m forsim.claims: nothing written: {err}", file=sys.stderr)
+        return 2
     print(markdown)
     log.info("wrote %s", path)
     return 0

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from forsim.claims import (
+    CONSTANT,
     CONTRADICTED,
     INCONCLUSIVE,
     SUPPORTED,
@@ -129,3 +130,96 @@ def test_no_run_writes_nothing_and_fails(tmp_path, capsys):
     assert main([str(tmp_path / "empty")]) == 1
     assert "nothing written: no run with a result" in capsys.readouterr().err
     assert list((tmp_path / "empty").iterdir()) == []
+
+
+def test_a_metric_constant_over_every_episode_of_both_rows_is_not_testable_here(tmp_path, capsys):
+    # The highway: ORR 0 in every episode of every row (before: "Stepwise Prediction has the lowest ORR" read
+    # as contradicted, +0.00 [+0.00, +0.00]); UC the same constant in ForSim's and RIFT's episodes.
+    sweep = tmp_path / "sweep"
+    table_iii = {"stepwise": FORSIM_SIM, "constant_action": ("rift", "aligned", "constant_action"),
+                 "single": ("rift", "aligned", "single"), "rift": RIFT_SIM, "il": ("il", "aligned", "stepwise")}
+    for name, choices in table_iii.items():
+        for seed in SEEDS:
+            cpk = episodes(seed, 8.0, 3.0) - (2.0 if name == "stepwise" else 0.0)
+            make_run_with_episodes(sweep / f"{name}_s{seed}", *choices, seed,
+                                   {"ORR": np.zeros(N), "UC": np.full(N, 40.0), "CPK": cpk,
+                                    "RP": episodes(seed + 10, 600.0, 200.0)})
+    groups, _ = judge_all(find_runs([sweep]))
+    results = {res.key: res for res in groups[0].results}
+    c3 = results["C3"]
+    assert c3.verdict == CONSTANT and [v for _, _, v in c3.parts] == [CONSTANT, CONSTANT]
+    # C1: CPK lower (supported), RP not lower by more than 5 % (supported), UC constant: judged on the first two.
+    c1 = results["C1"]
+    assert [v for _, _, v in c1.parts] == [SUPPORTED, SUPPORTED, CONSTANT]
+    assert c1.verdict == SUPPORTED
+    assert c1.verdict_text == ("supported; not testable here (the metric is constant): "
+                               "UC: ForSim-Pluto (ours) - RIFT-Pluto")
+    assert claim_verdict([CONSTANT, INCONCLUSIVE]) == INCONCLUSIVE
+    assert claim_verdict([CONSTANT, CONTRADICTED]) == CONTRADICTED
+    assert claim_verdict([CONSTANT]) == CONSTANT
+    assert main([str(sweep), "--out", str(tmp_path / "out")]) == 0
+    written = capsys.readouterr().out
+    line = next(x for x in written.splitlines() if x.startswith("| C1:"))
+    assert "**supported**; not testable here (the metric is constant): UC: ForSim-Pluto (ours) - RIFT-Pluto |" in line
+    assert "UC: ForSim-Pluto (ours) - RIFT-Pluto = +0.00 [+0.00, +0.00]: not testable here (the metric is constant)" \
+        in line
+    line = next(x for x in written.splitlines() if x.startswith("| C3:"))
+    assert ("| **not testable here (the metric is constant)**: ORR: Stepwise Prediction - Constant-Action; ORR: "
+            "Stepwise Prediction - Single-Prediction |") in line
+
+
+def test_runs_of_different_configs_are_judged_apart(tmp_path):
+    # -m experiment=rift,forsim algo.optimizer.lr=1e-4,3e-4: ForSim's CPK is RIFT's - 2 at lr=1e-4 and + 2 at
+    # lr=3e-4 (pooled, the two would cancel): C1 is judged once per lr, on the runs of that lr alone.
+    sweep = tmp_path / "sweep"
+    for lr, delta in ((1e-4, -2.0), (3e-4, 2.0)):
+        for seed in SEEDS:
+            cpk, rp, uc = episodes(seed, 8.0, 3.0), episodes(seed + 10, 600.0, 200.0), episodes(seed + 20, 40.0, 10.0)
+            config = {"algo": {"optimizer": {"lr": lr}}}
+            make_run_with_episodes(sweep / f"rift_{lr}_s{seed}", *RIFT_SIM, seed, {"CPK": cpk, "RP": rp, "UC": uc},
+                                   config=config)
+            make_run_with_episodes(sweep / f"forsim_{lr}_s{seed}", *FORSIM_SIM, seed,
+                                   {"CPK": cpk + delta, "RP": rp, "UC": uc - 1.0}, config=config)
+    groups, _ = judge_all(find_runs([sweep]))
+    results = {res.key: res for res in groups[0].results if res.claim.key == "C1"}
+    assert sorted(results) == ["C1 [algo.optimizer.lr=0.0001]", "C1 [algo.optimizer.lr=0.0003]"]
+    assert results["C1 [algo.optimizer.lr=0.0001]"].verdict == SUPPORTED
+    assert results["C1 [algo.optimizer.lr=0.0003]"].verdict == CONTRADICTED
+    assert results["C1 [algo.optimizer.lr=0.0003]"].parts[0][1].value == pytest.approx(2.0)
+    assert results["C1 [algo.optimizer.lr=0.0003]"].parts[0][1].seeds == 3  # the seeds of one config, pooled
+    # A key outside the rows' groups that no choice of one config per row shares: not testable, named.
+    other = tmp_path / "other"
+    for seed in SEEDS:
+        make_run_with_episodes(other / f"rift_s{seed}", *RIFT_SIM, seed, {"CPK": episodes(seed, 8.0, 3.0)},
+                               config={"model": {"horizon": 6}})
+        make_run_with_episodes(other / f"forsim_s{seed}", *FORSIM_SIM, seed, {"CPK": episodes(seed, 6.0, 3.0)},
+                               config={"model": {"horizon": 8}})
+    groups, _ = judge_all(find_runs([other]))
+    c1 = next(res for res in groups[0].results if res.claim.key == "C1")
+    assert c1.verdict == ("not testable (no choice of one config per row agrees on the keys they share: "
+                          "model.horizon: 6 / 8)")
+
+
+def test_claims_of_a_run_folder_given_alone_are_not_written_into_it(tmp_path, capsys):
+    run = tmp_path / "runs" / "rift_s0"
+    make_run_with_episodes(run, *RIFT_SIM, 0, {"CPK": episodes(0, 8.0, 3.0)})
+    before = sorted(p.name for p in run.iterdir())
+    assert main([str(run)]) == 2
+    assert f"nothing written: {run} (the default output folder" in capsys.readouterr().err
+    assert sorted(p.name for p in run.iterdir()) == before
+    assert main([str(run), "--out", str(tmp_path / "out")]) == 0
+    assert (tmp_path / "out" / "claims.md").exists() and sorted(p.name for p in run.iterdir()) == before
+
+
+def test_a_reference_row_added_to_a_table_is_not_part_of_the_lowest_among_claims(monkeypatch):
+    import dataclasses
+
+    import forsim.rows
+
+    aligned = next(r for r in forsim.rows.ROWS if r.table == "II" and r.key == "aligned+stepwise")
+    extra = dataclasses.replace(aligned, key="endpoint_aligned+stepwise", label="Endpoint-Aligned", reference=True)
+    monkeypatch.setattr(forsim.rows, "ROWS", [*forsim.rows.ROWS, extra])
+    from forsim.claims import _lowest
+
+    others = {p.baseline.key for p in _lowest("II", "aligned+stepwise", "CPK")}
+    assert extra.key not in others and len(others) == 4  # the paper's other four centre paradigms

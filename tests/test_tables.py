@@ -21,15 +21,20 @@ N_I = len(table_metrics("I"))  # Table I's metric columns
 
 
 def make_run(folder, experiment, algo, rollout, others, seed, metrics=None, budget="small", demos="human",
-             world=None):
+             world=None, config=None):
     """A run folder: .hydra/config.yaml always, metrics.csv only when ``metrics`` is given. ``world`` None: a run
-    from before the world group (no world key or column)."""
+    from before the world group (no world key or column). ``config``: more keys of its config (merged in)."""
     (folder / ".hydra").mkdir(parents=True)
     (folder / ".hydra" / "config.yaml").write_text(
         f"experiment: {experiment or 'null'}\nseed: {seed}\nalgo:\n  name: {algo}\nrollout:\n  name: {rollout}\n"
         f"others:\n  name: {others}\ndemos:\n  name: {demos}\nenv:\n  name: highway\nbudget:\n  name: {budget}\n"
         + ("" if world is None else f"world:\n  name: {world}\n")
         + "cache_dir: ${oc.env:FORSIM_CACHE,outputs/cache}\n")
+    if config:
+        from omegaconf import OmegaConf
+
+        path = folder / ".hydra" / "config.yaml"
+        OmegaConf.save(OmegaConf.merge(OmegaConf.load(path), config), path)
     if metrics is not None:
         row = {**BASE, **metrics, "experiment": experiment, "algo": algo, "rollout": rollout, "others": others,
                "demos": demos, "env": "highway", **({} if world is None else {"world": world}), "budget": budget,
@@ -229,6 +234,119 @@ def test_runs_of_the_two_real_domains_never_share_a_table(tmp_path):
         assert cells(table, "Pluto")[cpk].strip("*<u/>") == value, env
 
 
+# --- runs of different configs: a line each --------------------------------------------------------------
+
+
+RIFT = ("rift", "trajectory_tracking", "constant_action")
+
+
+def test_a_sweep_over_a_key_gives_a_line_per_value_and_pools_the_seeds_of_each(tmp_path, caplog):
+    # -m algo.optimizer.lr=1e-4,3e-4 seed=0,1 over RIFT, beside IL (its default config): two RIFT lines,
+    # each the mean over its two seeds.
+    sweep = tmp_path / "sweep"
+    cpk = {1e-4: [4.0, 6.0], 3e-4: [2.0, 2.0]}
+    for lr, values in cpk.items():
+        for seed in (0, 1):
+            make_run(sweep / f"algo.optimizer.lr={lr},seed={seed}", "rift", *RIFT, seed, {"CPK": values[seed]},
+                     config={"algo": {"optimizer": {"lr": lr}}})
+    for seed in (0, 1):
+        make_run(sweep / f"il,seed={seed}", "il", "il", "aligned", "stepwise", seed, {"CPK": 9.0})
+    with caplog.at_level(logging.WARNING, logger="forsim.tables"):
+        report = make_tables([sweep], figures=False, curves=False, tables=["I"], baseline="il")
+    md, col = report.markdown, 2 + metric_keys().index("CPK")
+    assert cells(md, "RIFT-Pluto [algo.optimizer.lr=0.0001]")[col] == "<u>5.00</u> ± 1.41"
+    assert cells(md, "RIFT-Pluto [algo.optimizer.lr=0.0003]")[col] == "**2.00** ± 0.00"
+    assert cells(md, "Pluto")[col] == "9.00 ± 0.00"  # IL's runs agree on every key: no config in its label
+    assert not any(x.startswith("| RIFT-Pluto |") for x in md.splitlines())
+    assert "several runs" not in caplog.text
+    assert r"RIFT-Pluto [algo.optimizer.lr=0.0003] & RLFT" in (sweep / "tables.tex").read_text()
+    tidy = pd.read_csv(sweep / "tables.csv").set_index(["row", "config", "metric"])
+    assert tidy.loc[("rift", "algo.optimizer.lr=0.0003", "CPK"), "mean"] == 2.0
+    assert tidy.loc[("rift", "algo.optimizer.lr=0.0001", "CPK"), "n"] == 2
+    assert tidy.loc[("rift", "algo.optimizer.lr=0.0001", "CPK"), "label"] == "RIFT-Pluto [algo.optimizer.lr=0.0001]"
+    results = pd.read_csv(sweep / "results.csv").set_index("path")
+    assert results.loc[str(sweep / "algo.optimizer.lr=0.0003,seed=1"), "tables"] == "I:rift [algo.optimizer.lr=0.0003]"
+    # The paired view: each line against the baseline (IL, one config).
+    paired = pd.read_csv(sweep / "paired.csv").set_index(["row", "config", "metric"])
+    assert paired.loc[("rift", "algo.optimizer.lr=0.0003", "CPK"), "difference"] == -7.0
+    assert cells(md.split("### Paired differences")[1], "RIFT-Pluto [algo.optimizer.lr=0.0001]")[col - 1] == "-4.00"
+    # Against a baseline of two configs: each line against each comparable baseline line.
+    view = make_tables([sweep], figures=False, curves=False, tables=["I"]).views[0]
+    assert sorted(view.cells) == ["il vs rift [algo.optimizer.lr=0.0001]", "il vs rift [algo.optimizer.lr=0.0003]"]
+    assert view.cells["il vs rift [algo.optimizer.lr=0.0003]"]["CPK"].value == 7.0
+
+
+def test_runs_of_one_row_and_seed_with_another_config_are_not_merged(tmp_path, caplog):
+    # One model.horizon=8 run and one default run of RIFT, seed 0 (before: one row, one of them, a warning that
+    # did not say their configs differ); two identical runs still share one cell, with a warning.
+    sweep = tmp_path / "sweep"
+    make_run(sweep / "default", "rift", *RIFT, 0, {"CPK": 4.0}, config={"model": {"horizon": 6}})
+    make_run(sweep / "horizon8", "rift", *RIFT, 0, {"CPK": 1.0}, config={"model": {"horizon": 8}})
+    make_run(sweep / "horizon8_again", "rift", *RIFT, 0, {"CPK": 3.0}, config={"model": {"horizon": 8}})
+    with caplog.at_level(logging.WARNING, logger="forsim.tables"):
+        md = make_tables([sweep], figures=False, curves=False, tables=["I"]).markdown
+    col = 2 + metric_keys().index("CPK")
+    assert cells(md, "RIFT-Pluto [model.horizon=6]")[col] == "<u>4.00</u>"
+    assert cells(md, "RIFT-Pluto [model.horizon=8]")[col] == "**1.00**"
+    assert (f"rift [model.horizon=8] seed 0: several runs of the same config, using {sweep / 'horizon8'} "
+            f"(not {sweep / 'horizon8_again'})") in caplog.text
+    # A key outside the rows' own groups names every row's line (here IL's, of one config), so that the rows
+    # compared are seen to differ in it.
+    make_run(sweep / "il", "il", "il", "aligned", "stepwise", 0, {"CPK": 9.0}, config={"model": {"horizon": 8}})
+    md = make_tables([sweep], figures=False, curves=False, tables=["I"]).markdown
+    assert cells(md, "Pluto [model.horizon=8]")[col] == "9.00"
+    # Keys that do not change results (the seed, the preset's name, cache_dir, threads, workers) split nothing.
+    other = tmp_path / "other"
+    make_run(other / "a", "rift", *RIFT, 0, {"CPK": 4.0}, config={"threads": 1, "workers": 2, "cache_dir": "/a"})
+    make_run(other / "b", None, *RIFT, 1, {"CPK": 2.0}, config={"threads": 4, "workers": None, "cache_dir": "/b"})
+    assert cells(make_tables([other], figures=False, curves=False).markdown, "RIFT-Pluto")[col] == "**3.00** ± 1.41"
+
+
+def test_the_tables_name_every_failed_job(tmp_path, caplog, capsys):
+    # A job that failed its config check leaves only FAILED; one that failed while running, FAILED and its config.
+    sweep = tmp_path / "sweep"
+    make_run(sweep / "il", "il", "il", "aligned", "stepwise", 0, {})
+    (sweep / "bad_horizon").mkdir()
+    (sweep / "bad_horizon" / "FAILED").write_text("invalid config:\n  - model.horizon: -1, expected > 0\n"
+                                                  "  - seed: -2, expected >= 0\n")
+    make_run(sweep / "ppo", "ppo", "ppo", "aligned", "stepwise", 0)
+    (sweep / "ppo" / "FAILED").write_text("Traceback (most recent call last):\n  ...\nValueError: boom\n")
+    with caplog.at_level(logging.WARNING, logger="forsim.tables"):
+        assert main([str(sweep), "--no-figures", "--no-curves"]) == 0
+    printed = capsys.readouterr().out
+    section = printed.split("### Failed runs (2)")[1]
+    assert f"- {sweep / 'bad_horizon'}: model.horizon: -1, expected > 0; seed: -2, expected >= 0" in section
+    assert f"- {sweep / 'ppo'}: ValueError: boom" in section
+    assert (sweep / "tables.md").read_text().strip() == printed.strip()
+    assert f"%   {sweep / 'bad_horizon'}: model.horizon: -1" in (sweep / "tables.tex").read_text()
+    assert f"2 failed job(s) (FAILED in the folder): {sweep / 'bad_horizon'}: model.horizon" in caplog.text
+    results = pd.read_csv(sweep / "results.csv").set_index("path")
+    assert results.loc[str(sweep / "bad_horizon"), "status"] == "skipped"
+    assert results.loc[str(sweep / "ppo"), "failed"] == "ValueError: boom"
+    # Where every job failed its config check there is no table, and the warning names each.
+    alone = tmp_path / "alone"
+    (alone / "job0").mkdir(parents=True)
+    (alone / "job0" / "FAILED").write_text("invalid config:\n  - env.dt: 0\n")
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="forsim.tables"):
+        assert main([str(alone)]) == 1
+    assert f"{alone / 'job0'}: env.dt: 0" in caplog.text
+
+
+def test_a_run_folder_given_alone_is_not_written_into(tmp_path, capsys):
+    run = tmp_path / "runs" / "rift_s0"
+    make_run(run, "rift", *RIFT, 0, {"CPK": 4.0})
+    before = sorted(p.name for p in run.iterdir())
+    assert main([str(run), "--no-figures", "--no-curves"]) == 2  # the default (the folder itself): refused
+    err = capsys.readouterr().err
+    assert "no table written" in err and f"is the run folder {run}" in err and "--out" in err
+    assert main([str(run), "--out", str(run / "tables")]) == 2  # inside it: refused too
+    assert "is inside the run folder" in capsys.readouterr().err
+    assert sorted(p.name for p in run.iterdir()) == before and not (tmp_path / "runs" / "tables.md").exists()
+    assert main([str(run), "--out", str(tmp_path / "out"), "--no-figures", "--no-curves"]) == 0
+    assert (tmp_path / "out" / "tables.md").exists() and sorted(p.name for p in run.iterdir()) == before
+
+
 # --- errors ------------------------------------------------------------------------------------------
 
 
@@ -380,12 +498,12 @@ def write_episodes(folder, seeds, values):
     return {m.key: float(frame[m.key].mean()) for m in REGISTRY}
 
 
-def make_run_with_episodes(folder, algo, rollout, others, seed, values, seeds=None, budget="small"):
-    """A finished run (``make_run``) whose metrics.csv holds the means of its episodes (``write_episodes``;
-    the evaluation episode seeds ``seeds``, default 100 x seed + 0, 1, ...)."""
+def make_run_with_episodes(folder, algo, rollout, others, seed, values, seeds=None, budget="small", config=None):
+    """A finished run (``make_run``, ``config`` its extra config keys) whose metrics.csv holds the means of its
+    episodes (``write_episodes``; the evaluation episode seeds ``seeds``, default 100 x seed + 0, 1, ...)."""
     n = len(next(iter(values.values())))
     seeds = [100 * seed + k for k in range(n)] if seeds is None else seeds
-    make_run(folder, None, algo, rollout, others, seed, {}, budget)
+    make_run(folder, None, algo, rollout, others, seed, {}, budget, config=config)
     metrics = write_episodes(folder, seeds, values)
     pd.DataFrame([{**metrics, "experiment": None, "algo": algo, "rollout": rollout, "others": others,
                    "demos": "human", "env": "highway", "budget": budget, "seed": seed}]).to_csv(

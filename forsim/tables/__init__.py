@@ -6,7 +6,18 @@ the metric columns of the registry ``forsim.metrics.REGISTRY`` plus the identity
 ``forsim.rows.IDENTITY``: ``experiment, algo, rollout, others, demos, env, world, budget, seed``) or, for a run that
 failed or has not finished, with only ``.hydra/config.yaml`` (its identity is read from the config).
 A run folder that gives no identity is skipped, with the reason: ``metrics.csv``'s parse error or
-missing columns, and a missing or unreadable ``.hydra/config.yaml``.
+missing columns, and a missing or unreadable ``.hydra/config.yaml``. A folder with ``FAILED`` (a sweep job's
+traceback or config error) is a run folder too, even alone: every failed job is named, with the gist of its
+``FAILED``, in a warning and in a "Failed runs" list at the end of ``tables.md`` (a comment in ``tables.tex``;
+``results.csv``'s ``failed`` column).
+
+Lines: runs of different configs never share a cell. A row's runs are split by their ``.hydra/config.yaml``
+(every key but the seed, the preset's name, ``cache_dir``, ``threads``, ``workers`` and ``hydra``:
+``runs.NOT_RESULTS``) into one *line* each (``aggregate.lines_of``), labelled with the keys that tell them
+apart (``RIFT-Pluto [algo.optimizer.lr=0.0003]``), so a sweep over a hyperparameter gives a line per value,
+each pooling its seeds; a key outside the rows' own groups (``model.horizon``, ...) that varies in the table
+names every line's value. The Markdown and LaTeX show the label, ``tables.csv`` and ``paired.csv`` a ``config``
+column beside ``row``.
 
 Which tables (``aggregate``). A run belongs to every row whose choices it matches
 (``forsim.rows.row_of``: by what ran, not by the preset's name), so the one ForSim run (rift + aligned +
@@ -29,13 +40,14 @@ parts; none for S-SW, A-SW and S-WD, or where a run lacks episode data, which a 
 seeds expected are every seed that occurs in that table. A cell with fewer seeds than
 expected shows their count, ``(2/3)``; a row or cell without any result is an em dash (—), and every
 missing or failed run is named in a warning (``rift seed 2: no metrics.csv (failed or not run)``). Of
-several runs of one row and seed (the same configuration in two folders) the first by path with a
+several runs of one line and seed (the same config in two folders) the first by path with a
 result is used, and a warning names both. Per column the best value is bold and the second best
 underlined (Markdown ``<u>``) or dark blue (LaTeX), by the metric's direction, compared at its printed
 precision (``Metric.decimals``) so that ties share the mark.
 
 The paired view (``aggregate.paired_view``): per table that has the row ``--baseline`` (a row key of
-``forsim.rows``, default ``rift``), every other row minus the baseline per metric, paired by seed and
+``forsim.rows``, default ``rift``), every other line minus each baseline line of a config it agrees with
+(``aggregate.comparable``: the same value of every key both name) per metric, paired by seed and
 evaluation episode seed (the same scenarios driven by both rows), with its 95 % bootstrap interval
 (the pairs resampled within seeds) and ``*`` where the interval excludes 0. Where the baseline row has
 no run (or is not a row of the table) the view says so and is skipped.
@@ -45,7 +57,9 @@ each table of the mix is followed by one per scenario (``env=mix/roundabout``, .
 that scenario's evaluation episodes alone (``scenario_metrics.csv``), and its paired view on the pairs of
 those episodes.
 
-Writes (``render``) to ``--out`` (default: the first folder) ``tables.md`` (the tables, then the
+Writes (``render``) to ``--out`` (default: the first folder; never a run folder or a folder inside one, which
+is refused with exit 2, so a run folder given alone needs ``--out``: its parent, the default one might expect,
+is usually a sweep folder whose own tables it would overwrite) ``tables.md`` (the tables, then the
 paired views), ``tables.tex`` (booktabs; needs ``\\usepackage{booktabs,xcolor}`` and the ``DarkBlue``
 colour, see the file's header), ``results.csv`` (one row per run: identity, status, reason, folder, the
 table rows it fed, metrics), ``tables.csv`` (one row per cell: mean, std, n, the interval and its
@@ -65,11 +79,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .aggregate import TABLES, PairedView, Table, TableResult, build_tables, paired_view
-from .render import paired_markdown, to_markdown, write_outputs
-from .runs import Run, find_runs, read_run, scenario_runs
+from .render import failed_markdown, paired_markdown, to_markdown, write_outputs
+from .runs import OutputInRunFolder, Run, failed_runs, find_runs, output_folder, read_run, scenario_runs
 
-__all__ = ["DEFAULT_BASELINE", "TABLES", "NoTables", "PairedView", "Report", "Run", "Table", "TableResult",
-           "build_tables", "find_runs", "make_tables", "paired_view", "read_run"]
+__all__ = ["DEFAULT_BASELINE", "TABLES", "NoTables", "OutputInRunFolder", "PairedView", "Report", "Run", "Table",
+           "TableResult", "build_tables", "find_runs", "make_tables", "paired_view", "read_run"]
 
 DEFAULT_BASELINE = "rift"
 
@@ -109,11 +123,17 @@ def make_tables(folders: Sequence[str | Path], out: str | Path | None = None, fi
     and their paired views against the row ``baseline`` (a row key of ``forsim.rows``), with the
     breakdown of ``env=mix`` runs by scenario unless ``by_scenario`` is False, and write every
     output file into ``out`` (default: the first folder). Warnings are logged and returned. Raises
-    ``NoTables`` (having written nothing) where no table can be made."""
+    ``NoTables`` (having written nothing) where no table can be made, and ``OutputInRunFolder`` where ``out``
+    (or the default) is a run folder or inside one."""
     runs = find_runs(folders)
+    where = output_folder(out, folders, runs)
+    failed = failed_runs(runs)
     if by_scenario:
         runs += [sub for r in runs for sub in scenario_runs(r)]
     warnings = [f"{r.path}: skipped: {r.reason}" for r in runs if r.status == "skipped"]
+    if failed:
+        warnings.append(f"{len(failed)} failed job(s) (FAILED in the folder): "
+                        + "; ".join(f"{r.path}: {r.failure}" for r in failed))
     results = build_tables(runs, tables)
     warnings += [w for res in results for w in res.warnings]
     if results:
@@ -125,7 +145,7 @@ def make_tables(folders: Sequence[str | Path], out: str | Path | None = None, fi
     if not results:
         raise NoTables(_no_tables_reason(folders, runs))
     views = [paired_view(r, baseline) for r in results]
-    markdown = "\n\n".join([to_markdown(r) for r in results] + [paired_markdown(v) for v in views])
-    files = write_outputs(markdown, results, runs, Path(out if out is not None else folders[0]), figures, curves,
-                          views)
+    markdown = "\n\n".join([to_markdown(r) for r in results] + [paired_markdown(v) for v in views]
+                            + ([failed_markdown(failed)] if failed else []))
+    files = write_outputs(markdown, results, runs, where, figures, curves, views)
     return Report(markdown, results, runs, warnings, files, views)

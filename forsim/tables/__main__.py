@@ -8,7 +8,7 @@ import sys
 from collections.abc import Sequence
 
 from forsim.rows import ROWS, TABLE_NAMES
-from forsim.tables import DEFAULT_BASELINE, NoTables, make_tables
+from forsim.tables import DEFAULT_BASELINE, NoTables, OutputInRunFolder, make_tables
 
 log = logging.getLogger("forsim.tables")
 
@@ -32,7 +32,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m forsim.tables",
                                      description="The paper's Tables I-III from run folders (see forsim.tables).")
     parser.add_argument("folders", nargs="+", help="sweep folder(s) (or run folders) to search for runs")
-    parser.add_argument("--out", default=None, help="output folder (default: the first folder)")
+    parser.add_argument("--out", default=None, help="output folder (default: the first folder; never a run folder: "
+                                                    "give --out for a run folder given alone)")
     parser.add_argument("--tables", type=_table_names, default=None,
                         help="only these tables, e.g. I,II (default: chosen from the runs, see forsim.tables)")
     parser.add_argument("--baseline", type=_row_key, default=DEFAULT_BASELINE,
@@ -50,6 +51,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except NoTables as err:
         print(f"python -m forsim.tables: no table written: {err}", file=sys.stderr)
         return 1
+    except OutputInRunFolder as err:
+        print(f"python -m forsim.tables: no table written: {err}", file=sys.stderr)
+        return 2
     print(report.markdown)
     log.info("wrote %s", ", ".join(str(p) for p in report.files[:5 + len(report.results)]))
     return 0

@@ -4,6 +4,15 @@ differences against a baseline row.
 
 A table's rows are ``forsim.rows.rows_of(name)`` and its columns ``forsim.metrics.table_metrics(name)``;
 the rule that chooses the tables is in the package docstring (``forsim.tables``).
+
+A row's runs are split into *lines* by their config (``Run.config``: every key but ``runs.NOT_RESULTS``), so
+that runs of different configs never share a cell: a line is a row and the values of the keys that tell its
+runs apart (``lines_of``), shown in its label (``RIFT-Pluto [algo.optimizer.lr=0.0003]``). The keys a line
+names are those that vary among its row's runs and those outside the row's own config groups
+(``ROW_GROUPS``: ``algo``, ``demos``, ``rollout``, ``others``) that vary among the table's runs
+(``context_keys``: ``model.horizon``, ``env.cbv_slots``, ...). Two lines are *comparable* where they agree on
+every key both name (``comparable``): the paired view takes each line against every comparable line of the
+baseline row, and ``forsim.claims`` judges a claim on each comparable choice of one line per row.
 """
 
 from __future__ import annotations
@@ -16,9 +25,9 @@ import numpy as np
 import pandas as pd
 
 from forsim.metrics import Metric, table_metrics
-from forsim.rows import Row, row_of, rows_of
+from forsim.rows import IDENTITY_KEYS, ROWS, Row, row_of, rows_of
 
-from .runs import Run
+from .runs import ABSENT, Run, label_keys
 from .stats import Estimate, cell_interval, paired_difference
 
 
@@ -51,6 +60,81 @@ TABLES = (
     Table("II", "Ablation over centre rollout paradigms (* constant-action other agents)", "Paradigms"),
     Table("III", "Ablation over other-agent rollout paradigms (Trajectory-Aligned centre agent)", "Paradigms"),
 )
+
+
+# --- lines: a row's runs split by their config ------------------------------------------------------
+
+# The config groups that rows choose (``Row.choices``): their keys vary from row to row by definition.
+ROW_GROUPS = frozenset(IDENTITY_KEYS[k].split(".")[0] for r in ROWS for k in r.choices)
+UNKNOWN = (("config", "unknown (no readable .hydra/config.yaml)"),)
+
+
+@dataclass(frozen=True)
+class Line:
+    """One line of a table: ``row`` and the values of the config keys that tell its runs apart from other
+    runs (``config``: ``(key, value)`` pairs; empty where nothing does)."""
+
+    row: Row
+    config: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def config_text(self) -> str:
+        return ", ".join(f"{k}={v}" for k, v in self.config)
+
+    @property
+    def suffix(self) -> str:
+        return f" [{self.config_text}]" if self.config else ""
+
+    @property
+    def key(self) -> str:
+        """The row key, and the config where there is one (``rift [algo.optimizer.lr=0.0003]``)."""
+        return self.row.key + self.suffix
+
+    @property
+    def label(self) -> str:
+        return self.row.label + self.suffix
+
+
+def context_keys(runs: Sequence[Run]) -> list[str]:
+    """The keys outside ``ROW_GROUPS`` that tell the configs of ``runs`` apart (see the module docstring)."""
+    return label_keys([r.config for r in runs if r.config is not None],
+                      keep=lambda key: key.split(".")[0] not in ROW_GROUPS)
+
+
+def lines_of(row: Row, members: Sequence[Run], context: Sequence[str] = ()) -> list[tuple[Line, list[Run]]]:
+    """``members`` (runs of ``row``) split by config: ``(line, its runs)``, ordered by the config's values.
+    A line names the keys that vary among ``members`` and the ``context`` keys; a run without a readable
+    config joins its row's runs where they all agree, else is a line of its own (``UNKNOWN``)."""
+    known = [r.config for r in members if r.config is not None]
+    own = label_keys(known)
+    keys = sorted({*own, *context}, key=lambda k: (not k.endswith(".name"), k))
+    lines: dict[tuple, tuple[Line, list[Run]]] = {}
+    for r in members:
+        if r.config is None:
+            config = UNKNOWN if own else None  # None: the row's (only) config, once a run names it
+        else:
+            config = tuple((k, r.config.get(k, ABSENT)) for k in keys)
+        lines.setdefault(config, (None, []))[1].append(r)
+    if None in lines and len(lines) > 1:  # the runs without a config join the one config of their row
+        lone = lines.pop(None)[1]
+        next(iter(lines.values()))[1].extend(lone)
+    out = [(Line(row, config if config is not None else UNKNOWN if keys else ()),
+            sorted(runs, key=lambda r: str(r.path))) for config, (_, runs) in lines.items()]
+    return sorted(out, key=lambda line: (line[0].config == UNKNOWN, [_number_first(v) for _, v in line[0].config]))
+
+
+def _number_first(value: str) -> tuple[int, float, str]:
+    """Sort numbers by value (``8`` before ``10``), then text."""
+    try:
+        return 0, float(value), ""
+    except ValueError:
+        return 1, 0.0, value
+
+
+def comparable(a: Line, b: Line) -> bool:
+    """Whether two lines agree on every config key both name (see the module docstring)."""
+    theirs = dict(b.config)
+    return all(theirs[k] == v for k, v in a.config if k in theirs)
 
 
 # --- which tables ----------------------------------------------------------------------------------
@@ -102,9 +186,10 @@ class TableResult:
     env: str | None
     budget: str | None
     seeds: list[int]
-    cells: dict[str, dict[str, Cell]]  # row key -> metric -> cell
+    cells: dict[str, dict[str, Cell]]  # line key -> metric -> cell
     warnings: list[str]
-    runs: dict[str, dict[int, Run]] = field(default_factory=dict)  # row key -> seed -> the ok run of the cells
+    runs: dict[str, dict[int, Run]] = field(default_factory=dict)  # line key -> seed -> the ok run of the cells
+    lines: list[Line] = field(default_factory=list)  # the table's lines, in row order (``lines_of``)
 
     @property
     def title(self) -> str:
@@ -119,25 +204,27 @@ class TableResult:
 
     def frame(self) -> pd.DataFrame:
         """Rows x (metric, mean / std / n): the numbers behind the table."""
-        data = {(m, s): [getattr(self.cells[r.key][m], s) for r in self.table.rows]
+        data = {(m, s): [getattr(self.cells[line.key][m], s) for line in self.lines]
                 for m in self.table.columns for s in ("mean", "std", "n")}
-        return pd.DataFrame(data, index=[r.label for r in self.table.rows])
+        return pd.DataFrame(data, index=[line.label for line in self.lines])
 
     def tidy(self) -> pd.DataFrame:
-        """One row per (table row, metric): mean, std and n over seeds, the seeds expected, the 95 %
-        bootstrap interval (``ci_low``, ``ci_high``; empty where none), its episodes and why it is missing."""
+        """One row per (table line, metric): its row key, config (``Line.config_text``) and label, mean, std and n
+        over seeds, the seeds expected, the 95 % bootstrap interval (``ci_low``, ``ci_high``; empty where none),
+        its episodes and why it is missing."""
         return pd.DataFrame([
-            {"table": self.table.name, "env": self.env, "budget": self.budget, "row": r.key, "label": r.label,
-             "metric": m, "mean": c.mean, "std": c.std, "n": c.n, "expected": c.expected,
-             "ci_low": c.interval.low, "ci_high": c.interval.high, "episodes": c.interval.episodes,
-             "no_interval": "" if c.empty or c.interval.has_interval else c.interval.reason}
-            for r in self.table.rows for m in self.table.columns for c in (self.cells[r.key][m],)])
+            {"table": self.table.name, "env": self.env, "budget": self.budget, "row": line.row.key,
+             "config": line.config_text, "label": line.label, "metric": m, "mean": c.mean, "std": c.std, "n": c.n,
+             "expected": c.expected, "ci_low": c.interval.low, "ci_high": c.interval.high,
+             "episodes": c.interval.episodes, "no_interval": "" if c.empty or c.interval.has_interval
+             else c.interval.reason}
+            for line in self.lines for m in self.table.columns for c in (self.cells[line.key][m],)])
 
 
-def _mark_best(cells: dict[str, dict[str, Cell]], metrics: Sequence[Metric], rows: Sequence[Row]) -> None:
+def _mark_best(cells: dict[str, dict[str, Cell]], metrics: Sequence[Metric], lines: Sequence[Line]) -> None:
     """Best and second best per column by the metric's direction, compared at the printed precision
     so that ties share the mark. Reference rows (not in the paper) are shown but never ranked."""
-    ranked = [r.key for r in rows if not r.reference]
+    ranked = [line.key for line in lines if not line.row.reference]
     for m in metrics:
         present = [c for key in ranked if not (c := cells[key][m.key]).empty]
         values = sorted({round(c.mean, m.decimals) for c in present}, reverse=m.direction == "up")
@@ -147,13 +234,15 @@ def _mark_best(cells: dict[str, dict[str, Cell]], metrics: Sequence[Metric], row
 
 
 def one_per_seed(key: str, members: Sequence[Run], warnings: list[str]) -> dict[int, Run]:
-    """The run of each seed: of several, the first (by path) with a result."""
+    """The run of each seed: of several (of one config: ``lines_of`` has split the others off), the first (by
+    path) with a result."""
     by_seed: dict[int, Run] = {}
     for r in members:
         if r.seed in by_seed:
             keep = by_seed[r.seed] if by_seed[r.seed].status == "ok" or r.status != "ok" else r
             other = r if keep is by_seed[r.seed] else by_seed[r.seed]
-            warnings.append(f"{key} seed {r.seed}: several runs, using {keep.path} (not {other.path})")
+            warnings.append(f"{key} seed {r.seed}: several runs of the same config, using {keep.path} "
+                            f"(not {other.path})")
             by_seed[r.seed] = keep
         else:
             by_seed[r.seed] = r
@@ -189,32 +278,39 @@ def _missing_intervals(key: str, row: dict[str, Cell], metrics: Sequence[Metric]
 
 
 def aggregate(table: Table, runs: Sequence[Run], env: str | None, budget: str | None) -> TableResult:
-    """One table over the runs assigned to it (``run.tables``) with this env and budget. The seeds
-    expected of every row are those that occur in the table."""
+    """One table over the runs assigned to it (``run.tables``: the row key, made the line key here) with this
+    env and budget, a line per config of a row (``lines_of``). The seeds expected of every line are those that
+    occur in the table."""
     seeds = sorted({r.seed for r in runs if r.seed is not None})
     warnings: list[str] = []
     cells: dict[str, dict[str, Cell]] = {}
     members_ok: dict[str, dict[int, Run]] = {}
+    lines: list[Line] = []
+    context = context_keys(runs)
     for row in table.rows:
         members = [r for r in runs if r.tables.get(table.name) == row.key]
-        by_seed = one_per_seed(row.key, members, warnings)
         if not members:
             warnings.append(f"{row.key}: no run (row left empty)")
-        else:
-            for s in seeds:
+        for line, line_runs in lines_of(row, members, context) if members else [(Line(row), [])]:
+            key = line.key
+            lines.append(line)
+            for r in line_runs:
+                r.tables[table.name] = key
+            by_seed = one_per_seed(key, line_runs, warnings)
+            for s in seeds if line_runs else ():
                 r = by_seed.get(s)
                 if r is None:
-                    warnings.append(f"{row.key} seed {s}: no run folder (not run)")
+                    warnings.append(f"{key} seed {s}: no run folder (not run)")
                 elif r.status != "ok":
-                    warnings.append(f"{row.key} seed {s}: {r.reason} [{r.path}]")
-        ok = {s: by_seed[s] for s in seeds if s in by_seed and by_seed[s].status == "ok"}
-        cells[row.key] = {m.key: _with_interval(_cell(row.key, m.key, list(ok.values()), len(seeds), warnings), m, ok)
+                    warnings.append(f"{key} seed {s}: {r.reason} [{r.path}]")
+            ok = {s: by_seed[s] for s in seeds if s in by_seed and by_seed[s].status == "ok"}
+            cells[key] = {m.key: _with_interval(_cell(key, m.key, list(ok.values()), len(seeds), warnings), m, ok)
                           for m in table.metrics}
-        warnings += _missing_intervals(row.key, cells[row.key], table.metrics)
-        members_ok[row.key] = ok
-    _mark_best(cells, table.metrics, table.rows)
+            warnings += _missing_intervals(key, cells[key], table.metrics)
+            members_ok[key] = ok
+    _mark_best(cells, table.metrics, lines)
     prefix = f"Table {table.name} ({env}, {budget}): "
-    return TableResult(table, env, budget, seeds, cells, [prefix + w for w in warnings], members_ok)
+    return TableResult(table, env, budget, seeds, cells, [prefix + w for w in warnings], members_ok, lines)
 
 
 def build_tables(runs: Sequence[Run], names: Sequence[str] | None = None) -> list[TableResult]:
@@ -238,22 +334,43 @@ def build_tables(runs: Sequence[Run], names: Sequence[str] | None = None) -> lis
 
 
 @dataclass
+class Pair:
+    """A line of a paired view: ``line`` minus ``base`` (a comparable line of the baseline row), per metric."""
+
+    line: Line
+    base: Line
+    cells: dict[str, Estimate]
+
+    @property
+    def key(self) -> str:
+        """The line's key, and the baseline line's where the baseline row has a config."""
+        return self.line.key + (f" vs {self.base.key}" if self.base.config else "")
+
+
+@dataclass
 class PairedView:
-    """Every other row of a table minus its ``baseline`` row, per metric (``forsim.tables.stats.
-    paired_difference``); ``note`` says why there is no view (the baseline is not a row of the table,
-    or has no run), and then ``cells`` is empty."""
+    """Every other line of a table minus each comparable line of its ``baseline`` row (``comparable``), per
+    metric (``forsim.tables.stats.paired_difference``); ``note`` says why there is no view (the baseline is not
+    a row of the table, or has no run), and then ``pairs`` is empty; ``unpaired``: the lines with runs that no
+    baseline line is comparable with."""
 
     result: TableResult
     baseline: str
-    cells: dict[str, dict[str, Estimate]]  # row key -> metric -> row minus baseline
+    pairs: list[Pair]
     note: str = ""
+    unpaired: list[Line] = field(default_factory=list)
+
+    @property
+    def cells(self) -> dict[str, dict[str, Estimate]]:
+        """Pair key -> metric -> row minus baseline."""
+        return {p.key: p.cells for p in self.pairs}
 
     @property
     def baseline_row(self) -> Row | None:
         return next((r for r in self.result.table.rows if r.key == self.baseline), None)
 
-    COLUMNS = ("table", "env", "budget", "row", "baseline", "metric", "difference", "ci_low", "ci_high", "seeds",
-               "pairs", "excludes_zero", "no_interval")
+    COLUMNS = ("table", "env", "budget", "row", "config", "baseline", "baseline_config", "metric", "difference",
+               "ci_low", "ci_high", "seeds", "pairs", "excludes_zero", "no_interval")
 
     @classmethod
     def tidy_columns(cls) -> pd.DataFrame:
@@ -261,23 +378,30 @@ class PairedView:
         return pd.DataFrame(columns=list(cls.COLUMNS))
 
     def tidy(self) -> pd.DataFrame:
-        """One row per (row, metric): the difference, its interval, seeds, pairs, whether it excludes 0."""
+        """One row per (pair, metric): the difference, its interval, seeds, pairs, whether it excludes 0."""
         res = self.result
         return pd.DataFrame([
-            {"table": res.table.name, "env": res.env, "budget": res.budget, "row": key, "baseline": self.baseline,
+            {"table": res.table.name, "env": res.env, "budget": res.budget, "row": p.line.row.key,
+             "config": p.line.config_text, "baseline": self.baseline, "baseline_config": p.base.config_text,
              "metric": m, "difference": e.value, "ci_low": e.low, "ci_high": e.high, "seeds": e.seeds,
              "pairs": e.episodes, "excludes_zero": e.excludes_zero, "no_interval": "" if e.has_interval else e.reason}
-            for key, row in self.cells.items() for m, e in row.items()], columns=list(self.COLUMNS))
+            for p in self.pairs for m, e in p.cells.items()], columns=list(self.COLUMNS))
 
 
 def paired_view(result: TableResult, baseline: str) -> PairedView:
-    """The paired differences of every other row of ``result`` with runs against the row ``baseline``
-    (a row key of ``forsim.rows``), per metric of the table."""
+    """The paired differences of every other line of ``result`` with runs against each comparable line of the
+    row ``baseline`` (a row key of ``forsim.rows``) with runs, per metric of the table."""
     if baseline not in {r.key for r in result.table.rows}:
-        return PairedView(result, baseline, {}, f"{baseline} is not a row of Table {result.table.name}")
-    base = result.runs.get(baseline, {})
-    if not base:
-        return PairedView(result, baseline, {}, f"the baseline row {baseline} has no run")
-    cells = {r.key: {m.key: paired_difference(result.runs[r.key], base, m) for m in result.table.metrics}
-             for r in result.table.rows if r.key != baseline and result.runs.get(r.key)}
-    return PairedView(result, baseline, cells)
+        return PairedView(result, baseline, [], f"{baseline} is not a row of Table {result.table.name}")
+    bases = [line for line in result.lines if line.row.key == baseline and result.runs.get(line.key)]
+    if not bases:
+        return PairedView(result, baseline, [], f"the baseline row {baseline} has no run")
+    pairs, unpaired = [], []
+    for line in result.lines:
+        if line.row.key == baseline or not result.runs.get(line.key):
+            continue
+        against = [b for b in bases if comparable(line, b)]
+        unpaired += [] if against else [line]
+        pairs += [Pair(line, b, {m.key: paired_difference(result.runs[line.key], result.runs[b.key], m)
+                                 for m in result.table.metrics}) for b in against]
+    return PairedView(result, baseline, pairs, unpaired=unpaired)

@@ -21,10 +21,10 @@ import pandas as pd
 
 from forsim.cache import atomic_write
 from forsim.metrics import REGISTRY, Metric, metric_keys
-from forsim.rows import IDENTITY, Row
+from forsim.rows import IDENTITY
 
-from .aggregate import Cell, PairedView, Table, TableResult
-from .runs import Run
+from .aggregate import Cell, Line, PairedView, Table, TableResult
+from .runs import Run, failed_runs
 from .stats import CONFIDENCE, Estimate
 
 DASH = "—"
@@ -46,8 +46,9 @@ def column_groups(table: Table) -> list[tuple[str, int]]:
     return groups
 
 
-def _label(row: Row) -> str:
-    return row.label + (" (ref.)" if row.reference else "")
+def _label(line: Line) -> str:
+    """The row's label, ``(ref.)`` for a row not in the paper, then the line's config (``[key=value, ...]``)."""
+    return line.row.label + (" (ref.)" if line.row.reference else "") + line.suffix
 
 
 def _cell_text(c: Cell, metric: Metric, tex: bool) -> str:
@@ -79,9 +80,9 @@ def to_markdown(result: TableResult) -> str:
     head = first + [f"{m.key} {m.arrow}" for m in t.metrics]
     lines = [f"### {result.title}", "", "| " + " | ".join(head) + " |",
              "|" + "|".join([":--"] * len(first) + ["--:"] * len(t.metrics)) + "|"]
-    for row in t.rows:
-        first_cells = [_label(row)] + ([row.kind] if t.has_kind else [])
-        values = [_cell_text(result.cells[row.key][m.key], m, tex=False) for m in t.metrics]
+    for line in result.lines:
+        first_cells = [_label(line)] + ([line.row.kind] if t.has_kind else [])
+        values = [_cell_text(result.cells[line.key][m.key], m, tex=False) for m in t.metrics]
         lines.append("| " + " | ".join(first_cells + values) + " |")
     lines += ["", f"Mean ± std over seeds [{CONFIDENCE:.0%} bootstrap interval over the evaluation episodes within "
               "seeds, where the metric is a ratio of per-episode parts and the runs have episode_metrics.csv]; "
@@ -116,12 +117,12 @@ def to_latex(result: TableResult) -> str:
              " & ".join(first + groups) + r" \\", " ".join(rules),
              " & ".join([""] * lead + metrics) + r" \\", r"\midrule"]
     group = t.rows[0].group
-    for row in t.rows:
-        if row.group != group:
+    for line in result.lines:
+        if line.row.group != group:
             lines.append(r"\midrule")
-            group = row.group
-        cells = [_tex_escape(_label(row))] + ([_tex_escape(row.kind)] if t.has_kind else [])
-        cells += [_cell_text(result.cells[row.key][m.key], m, tex=True) for m in t.metrics]
+            group = line.row.group
+        cells = [_tex_escape(_label(line))] + ([_tex_escape(line.row.kind)] if t.has_kind else [])
+        cells += [_cell_text(result.cells[line.key][m.key], m, tex=True) for m in t.metrics]
         lines.append(" & ".join(cells) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
     return "\n".join(lines)
@@ -158,13 +159,10 @@ def paired_markdown(view: PairedView) -> str:
     t = view.result.table
     lines += ["| " + " | ".join([t.header] + [f"{m.key} {m.arrow}" for m in t.metrics]) + " |",
               "|" + "|".join([":--"] + ["--:"] * len(t.metrics)) + "|"]
-    for row in t.rows:
-        if row.key == view.baseline:
-            continue
-        cells = view.cells.get(row.key)
+    for label, cells in _paired_lines(view):
         values = [_paired_text(cells[m.key], m, tex=False) if cells else DASH for m in t.metrics]
-        lines.append("| " + " | ".join([_label(row)] + values) + " |")
-    return "\n".join(lines + ["", PAIRED_LEGEND])
+        lines.append("| " + " | ".join([label] + values) + " |")
+    return "\n".join(lines + ["", PAIRED_LEGEND] + _unpaired_note(view))
 
 
 def paired_latex(view: PairedView) -> str:
@@ -176,26 +174,56 @@ def paired_latex(view: PairedView) -> str:
              rf"\begin{{tabular}}{{l{'c' * len(t.metrics)}}}", r"\toprule",
              " & ".join([rf"\textbf{{{t.header}}}"] + [f"{_tex_escape(m.key)} {TEX_ARROWS[m.direction]}"
                                                        for m in t.metrics]) + r" \\", r"\midrule"]
-    for row in t.rows:
-        if row.key == view.baseline:
-            continue
-        cells = view.cells.get(row.key)
+    for label, cells in _paired_lines(view):
         values = [_paired_text(cells[m.key], m, tex=True) if cells else "---" for m in t.metrics]
-        lines.append(" & ".join([_tex_escape(_label(row))] + values) + r" \\")
+        lines.append(" & ".join([_tex_escape(label)] + values) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
-    return "\n".join(lines)
+    return "\n".join(lines + [f"% {x}" for x in _unpaired_note(view)])
+
+
+def _paired_lines(view: PairedView) -> list[tuple[str, dict[str, Estimate] | None]]:
+    """``(label, cells)`` of each line of the table but the baseline row's, in table order: one per comparable
+    baseline line (``Pair``), or one without cells (a dash) where it has no run or none is comparable."""
+    out = []
+    for line in view.result.lines:
+        if line.row.key == view.baseline:
+            continue
+        pairs = [p for p in view.pairs if p.line == line]
+        out += [(_label(line) + (f" vs {_label(p.base)}" if p.base.config else ""), p.cells) for p in pairs] \
+            or [(_label(line), None)]
+    return out
+
+
+def _unpaired_note(view: PairedView) -> list[str]:
+    if not view.unpaired:
+        return []
+    return [f"No baseline line of the same config for: {'; '.join(_label(x) for x in view.unpaired)} (the keys "
+            "both lines name differ)."]
+
+
+# --- the failed jobs ---------------------------------------------------------------------------------------
+
+
+def _failed_lines(failed: Sequence[Run]) -> list[str]:
+    return [f"{r.path}: {r.failure}" for r in failed]
+
+
+def failed_markdown(failed: Sequence[Run]) -> str:
+    """The failed jobs (``runs.failed_runs``): each folder and the gist of its ``FAILED``."""
+    return "\n".join([f"### Failed runs ({len(failed)})", "", *(f"- {x}" for x in _failed_lines(failed))])
 
 
 # --- the tidy CSVs and writing -------------------------------------------------------------------------
 
 
 def results_frame(runs: Sequence[Run]) -> pd.DataFrame:
-    """The tidy per-run table: identity, status, reason, folder, the table rows it fed, and the metrics."""
+    """The tidy per-run table: identity, status, reason, the gist of its ``FAILED`` (if any), folder, the table
+    lines it fed (``table:line key``) and the metrics."""
     keys = metric_keys()
-    rows = [{**r.identity(), "status": r.status, "reason": r.reason, "path": str(r.path),
+    rows = [{**r.identity(), "status": r.status, "reason": r.reason, "failed": r.failure or "", "path": str(r.path),
              "tables": ";".join(f"{k}:{v}" for k, v in sorted(r.tables.items())),
              **{m: r.metrics.get(m, math.nan) for m in keys}} for r in runs]
-    return pd.DataFrame(rows, columns=[*IDENTITY, "status", "reason", "path", "tables", *keys])
+    return pd.DataFrame(rows, columns=[*IDENTITY, "status", "reason", "failed", "path", "tables", *keys])
 
 
 def _write_text(path: Path, text: str) -> Path:
@@ -211,7 +239,10 @@ def write_outputs(markdown: str, results: Sequence[TableResult], runs: Sequence[
     ``PairedView.tidy``), a bar chart per table (``figures``) and every run's training curves (``curves``);
     returns the paths, these five first."""
     out.mkdir(parents=True, exist_ok=True)
-    tex = "\n\n".join([to_latex(r) for r in results] + [paired_latex(v) for v in views])
+    failed = failed_runs(runs)
+    tex = "\n\n".join([to_latex(r) for r in results] + [paired_latex(v) for v in views]
+                       + ([f"% Failed runs ({len(failed)}):\n" + "\n".join(f"%   {x}" for x in _failed_lines(failed))]
+                          if failed else []))
     files = [_write_text(out / "tables.md", markdown + "\n"),
              _write_text(out / "tables.tex", TEX_HEADER + "\n" + tex + "\n")]
     frames = {"results.csv": results_frame(runs),

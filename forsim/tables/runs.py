@@ -10,6 +10,16 @@ A *run folder* is a folder with ``metrics.csv`` or ``.hydra/config.yaml``. Its `
   ``metrics.csv`` (or the last line of the ``FAILED`` file a sweep job leaves);
 - ``skipped``: neither gives an identity; ``reason`` names the problem of both files.
 
+A folder that holds only ``FAILED`` (a sweep job that failed its config check before anything else was
+written, perhaps with ``.hydra/``) is a run folder too: ``failure`` is the gist of its ``FAILED`` file
+(``failure_gist``: a config error's problems, else the exception's line), for every run that has one, so
+that the tables and the claims name every failed job.
+
+A run's ``config`` is its ``.hydra/config.yaml`` flattened (``{"algo.optimizer.lr": "0.0003", ...}``, each
+value as text, resolved where it can be) less the keys that do not change its results (``NOT_RESULTS``:
+the seed, the preset's name, where caches live, threads and processes, Hydra's own); None where the run has
+no readable config. Runs whose ``config`` differs never share a table's cell (``forsim.tables.aggregate``).
+
 A run of ``env=mix`` with ``scenario_metrics.csv`` (``forsim.evaluate``) also gives one *scenario run*
 per scenario (``scenario_runs``): the same folder and identity with ``env`` = ``mix/<scenario>``, that
 scenario's metrics and its episodes only, so that every table of the mix is broken down by scenario in
@@ -25,7 +35,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,10 +45,16 @@ import pandas as pd
 from forsim.config import run_config
 from forsim.metrics import episode_columns, metric_keys, metrics_csv_columns
 from forsim.rows import IDENTITY, LATER_IDENTITY, run_identity
+from forsim.rundir import IGNORED_KEYS
 
 log = logging.getLogger(__name__)
 
 NOT_RUN = "no metrics.csv (failed or not run)"
+# The top-level config keys that do not change a run's results: the seed (the tables pool seeds), the
+# experiment preset's name (a label: forsim.rows defines a row by what ran), and those a run folder ignores
+# when it compares configs (forsim.rundir.IGNORED_KEYS: caches, threads, processes), and Hydra's own.
+NOT_RESULTS = ("seed", "experiment", "hydra", *IGNORED_KEYS)
+ABSENT = "(absent)"  # a config key a run's config lacks
 
 
 @dataclass
@@ -60,6 +76,8 @@ class Run:
     episodes: pd.DataFrame | None = field(default=None, repr=False)  # episode_metrics.csv (ok runs)
     episodes_reason: str = ""  # why ``episodes`` is None
     scenario: str | None = None  # a scenario run's scenario (``scenario_runs``); None for a whole run
+    config: dict[str, str] | None = field(default=None, repr=False)  # results_config of .hydra/config.yaml
+    failure: str | None = None  # the gist of its FAILED file, if it has one (failure_gist)
 
     def identity(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in IDENTITY}
@@ -144,19 +162,58 @@ def read_config_identity(folder: Path) -> tuple[dict[str, Any] | None, str]:
     return identity, ""
 
 
-def _failure(folder: Path) -> str | None:
-    """The last line of the ``FAILED`` file ``forsim.run`` writes for a failed sweep job, if any."""
+def failure_gist(folder: Path) -> str | None:
+    """The one-line gist of the ``FAILED`` file ``forsim.run`` writes for a failed sweep job (``forsim.run._gist``:
+    a config error's problems, else the exception), None where the folder has none."""
     path = folder / "FAILED"
     if not path.exists():
         return None
-    lines = [x for x in path.read_text(errors="replace").splitlines() if x.strip()]
-    return f"failed: {lines[-1].strip()}" if lines else "failed"
+    from forsim.run import _gist  # here: forsim.run imports Hydra's app machinery
+
+    try:
+        return _gist(path)
+    except (OSError, UnicodeDecodeError) as err:
+        return f"unreadable FAILED ({type(err).__name__}: {err})"
+
+
+def _text(value: Any) -> str:
+    """A config value as the tables print it (YAML's spelling of None and the booleans)."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    return str(value)
+
+
+def results_config(cfg: Any) -> dict[str, str]:
+    """A run's config (a DictConfig) flattened to ``{"a.b": value as text}``, resolved where it resolves, less
+    ``NOT_RESULTS`` (see the module docstring)."""
+    from omegaconf import OmegaConf
+
+    try:
+        plain = OmegaConf.to_container(cfg, resolve=True)
+    except Exception:  # noqa: BLE001 - an interpolation this machine cannot resolve: compare it as written
+        plain = OmegaConf.to_container(cfg, resolve=False)
+    plain = {k: v for k, v in plain.items() if k not in NOT_RESULTS}
+    flat = pd.json_normalize(plain, sep=".").iloc[0].to_dict() if plain else {}
+    return {k: _text(v) for k, v in sorted(flat.items())}
+
+
+def read_results_config(folder: Path) -> dict[str, str] | None:
+    """``results_config`` of the run's ``.hydra/config.yaml``, None where it has none or it is unreadable."""
+    if not (folder / ".hydra" / "config.yaml").exists():
+        return None
+    try:
+        return results_config(run_config(folder))
+    except Exception:  # noqa: BLE001 - a damaged config must not stop the tables (read_config_identity says why)
+        return None
 
 
 def read_run(folder: Path) -> Run | None:
     """The run in ``folder`` (None if it is not a run folder)."""
-    if not (folder / "metrics.csv").exists() and not (folder / ".hydra" / "config.yaml").exists():
+    if not any((folder / name).exists() for name in ("metrics.csv", ".hydra/config.yaml", "FAILED")):
         return None
+    failure = failure_gist(folder)
     found, problem = read_metrics_csv(folder / "metrics.csv")
     if found is not None:
         if found["algo"] is not None:
@@ -164,15 +221,16 @@ def read_run(folder: Path) -> Run | None:
             _fill_later_identity(found, folder)
             episodes, why = read_episode_metrics(folder / "episode_metrics.csv")
             return Run(folder, "ok", **{**found, "seed": _seed(found["seed"])}, metrics=metrics, episodes=episodes,
-                       episodes_reason=why)
+                       episodes_reason=why, config=read_results_config(folder), failure=failure)
         problem = "metrics.csv names no algo"
-    elif problem == NOT_RUN:
-        problem = _failure(folder) or problem
+    elif problem == NOT_RUN and failure is not None:
+        problem = f"failed: {failure}"
     identity, config_problem = read_config_identity(folder)
     if identity is None:
-        return Run(folder, "skipped", f"{problem}; {config_problem}")
+        return Run(folder, "skipped", f"{problem}; {config_problem}", failure=failure)
     _fill_later_identity(identity, folder)
-    return Run(folder, "failed", problem, **{**identity, "seed": _seed(identity["seed"])})
+    return Run(folder, "failed", problem, **{**identity, "seed": _seed(identity["seed"])},
+               config=read_results_config(folder), failure=failure)
 
 
 def _fill_later_identity(identity: dict[str, Any], folder: Path) -> None:
@@ -230,5 +288,66 @@ def scenario_runs(run: Run) -> list[Run]:
             log.warning("%s: scenario %s skipped: a value is not a number (%s)", path, name, err)
             continue
         out.append(Run(run.path, "ok", **{**run.identity(), "env": f"{run.env}/{name}"}, metrics=metrics,
-                       episodes=episodes, episodes_reason=reason, scenario=name))
+                       episodes=episodes, episodes_reason=reason, scenario=name, config=run.config))
     return out
+
+
+# --- which config keys tell runs apart ---------------------------------------------------------------
+
+
+def _order(key: str) -> tuple[bool, str]:
+    """The choices first (``algo.name``, ``model.name``, ...): they say what differs in a word."""
+    return not key.endswith(".name"), key
+
+
+def varying_keys(configs: Sequence[Mapping[str, str]]) -> list[str]:
+    """The keys whose value (``ABSENT`` where a config lacks it) is not the same in every one of ``configs``."""
+    keys = set().union(*configs) if configs else set()
+    return sorted((k for k in keys if len({c.get(k, ABSENT) for c in configs}) > 1), key=_order)
+
+
+def label_keys(configs: Sequence[Mapping[str, str]], keep: Callable[[str], bool] = lambda key: True) -> list[str]:
+    """The keys (of those ``keep`` accepts) that tell ``configs`` apart, as few as say it: ``varying_keys``,
+    less a key below a choice that varies too (``rollout.horizon`` beside ``rollout.name``) where the choice
+    alone splits the configs the same way."""
+    configs = [{k: v for k, v in c.items() if keep(k)} for c in configs]
+    keys = varying_keys(configs)
+
+    def splits(ks: Sequence[str]) -> int:
+        return len({tuple(c.get(k, ABSENT) for k in ks) for c in configs})
+
+    whole = splits(keys)
+    for key in [k for k in keys if not k.endswith(".name")]:
+        parts = key.split(".")
+        below_a_choice = any(f"{'.'.join(parts[:i])}.name" in keys for i in range(1, len(parts)))
+        if below_a_choice and splits(rest := [k for k in keys if k != key]) == whole:
+            keys = rest
+    return keys
+
+
+# --- where the outputs go -------------------------------------------------------------------------------
+
+
+class OutputInRunFolder(ValueError):
+    """The output folder is a run folder or inside one (a run folder is its run's record); nothing is written."""
+
+
+def output_folder(out: str | Path | None, folders: Sequence[str | Path], runs: Iterable[Run]) -> Path:
+    """Where ``forsim.tables`` and ``forsim.claims`` write: ``out``, by default the first of ``folders``; refused
+    (``OutputInRunFolder``) where that is one of ``runs``' folders or below one, e.g. a run folder given alone
+    without ``--out`` (its parent is no default either: it is usually a sweep folder with tables of its own)."""
+    where = Path(out if out is not None else folders[0])
+    target = where.resolve()
+    for run in runs:
+        if target == run.path.resolve() or run.path.resolve() in target.parents:
+            given = f"--out {where}" if out is not None else f"{where} (the default output folder, the first folder)"
+            raise OutputInRunFolder(f"{given} is {'' if target == run.path.resolve() else 'inside '}the run folder "
+                                    f"{run.path}, which is that run's record: give an output folder outside it "
+                                    "with --out DIR")
+    return where
+
+
+def failed_runs(runs: Iterable[Run]) -> list[Run]:
+    """The runs (not scenario runs) without a result whose folder holds ``FAILED``, by path: the failed jobs."""
+    return sorted((r for r in runs if r.failure is not None and r.status != "ok" and r.scenario is None),
+                  key=lambda r: str(r.path))

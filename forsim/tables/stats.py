@@ -184,3 +184,15 @@ def paired_difference(a: Mapping[int, Run], b: Mapping[int, Run], metric: Metric
     if not pairs:
         return Estimate(math.nan, reason="no evaluation episode seed in common")
     return mean_over_seeds([p.to_numpy() for p in pairs], paired_ratio(factor))
+
+
+def constant_episodes(runs: Sequence[Run], metric: Metric) -> bool:
+    """Whether every episode of ``runs`` (ok runs, of any rows) has the same value of ``metric`` (its
+    per-episode ratio ``scale * numerator / denominator``, the episodes where it is defined): a difference of
+    rows then cannot show anything. False where a run lacks the episode parts or no episode defines it."""
+    parts = [episode_parts(r, metric) for r in runs]
+    if not parts or any(p is None for p in parts):
+        return False
+    frame = pd.concat(parts)
+    values = (frame.num[frame.den != 0] / frame.den[frame.den != 0]).to_numpy()
+    return len(values) > 0 and bool(np.all(values == values[0]))
