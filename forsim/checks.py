@@ -107,10 +107,13 @@ class Rules:
             return MISSING
         return value
 
-    def whole(self, key: str, minimum: int = 1, nullable: bool = False, why: str = "", optional: bool = False):
-        """A whole number ``>= minimum`` (not a bool)."""
-        return self._rule(key, nullable, lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= minimum,
-                          f"must be a whole number (>= {minimum}){f' ({why})' if why else ''}", optional)
+    def whole(self, key: str, minimum: int = 1, nullable: bool = False, why: str = "", optional: bool = False,
+              maximum: int | None = None):
+        """A whole number ``>= minimum`` (and ``<= maximum`` where given; not a bool)."""
+        bound = f">= {minimum}" if maximum is None else f">= {minimum}, <= {maximum:_}"
+        return self._rule(key, nullable, lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= minimum
+                          and (maximum is None or v <= maximum),
+                          f"must be a whole number ({bound}){f' ({why})' if why else ''}", optional)
 
     def positive(self, key: str, nullable: bool = False):
         """A number ``> 0``."""

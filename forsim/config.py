@@ -66,10 +66,20 @@ def _world_resolver(scenario: str) -> str:
     return "torch" if str(scenario) in COVERED else "highway_env"
 
 
+def _by_world(counts, *, _root_) -> object:
+    """``${forsim.by_world:{highway_env: 50, torch: 200}}``: the value of this run's world (``world.name``), so one
+    key (``budget.eval.episodes``) holds each world's default and a value given on the command line holds on both."""
+    world = OmegaConf.select(_root_, "world.name")
+    if world not in counts:
+        raise ConfigError(f"forsim.by_world: no value for world {world!r} in {dict(counts)}")
+    return counts[world]
+
+
 def register() -> None:
     """Register the ``sweep`` group (every ``sweeps/*.yaml``) in Hydra's ConfigStore and the
     ``forsim.presets`` resolver (``${forsim.presets:I,II}`` -> the presets of those tables' rows) and
-    ``forsim.ablations`` (the presets of their ablation rows), ``forsim.world`` (``world=auto``'s choice).
+    ``forsim.ablations`` (the presets of their ablation rows), ``forsim.world`` (``world=auto``'s choice),
+    ``forsim.by_world`` (a value per world, :func:`_by_world`).
     Idempotent; ``forsim.run`` and :func:`compose` call it before composing."""
     global _registered
     if _registered:
@@ -86,6 +96,8 @@ def register() -> None:
         OmegaConf.register_new_resolver("forsim.ablations", _ablations_resolver)
     if not OmegaConf.has_resolver("forsim.world"):  # world=auto: torch where it models the scenario
         OmegaConf.register_new_resolver("forsim.world", _world_resolver)
+    if not OmegaConf.has_resolver("forsim.by_world"):  # budget.eval.episodes: each world's default count
+        OmegaConf.register_new_resolver("forsim.by_world", _by_world)
     if not OmegaConf.has_resolver("forsim.pid"):  # the pending-config folder of this process (forsim.rundir)
         OmegaConf.register_new_resolver("forsim.pid", os.getpid)
     _registered = True
@@ -162,9 +174,20 @@ def check_overrides(overrides: Sequence[str]) -> None:
              if o.is_add() and o.key_or_group.split("@")[0].split("/")[0] not in config_groups()]
     if added:
         keys = ", ".join(o.key_or_group for o in added)
+        renamed = [hint for o in added if (hint := renamed_key(o.key_or_group))]
         raise ConfigError(f"invalid config:\n  - {keys}: added with '+', but no code reads it (no config declares "
-                          "it)\nCheck the spelling against python -m forsim.run --cfg job (keys are overridden "
+                          "it)" + "".join(f"\n  - {hint}" for hint in renamed)
+                          + "\nCheck the spelling against python -m forsim.run --cfg job (keys are overridden "
                           "without '+').")
+
+
+def renamed_key(key: str) -> str | None:
+    """What to use instead of ``key`` where it is a key that is no longer read (:data:`forsim.budget.RENAMED`)."""
+    from forsim.budget import RENAMED
+
+    stage, _, name = key.removeprefix("budget.").partition(".")
+    new = RENAMED.get(stage, {}).get(name) if key.startswith("budget.") else None
+    return f"{key} is no longer read: use {new}" if new else None
 
 
 def _multiple_of(value: float, step: float) -> bool:
@@ -195,10 +218,13 @@ def device_problems(value) -> list[str]:
 
 
 def root_problems(cfg: DictConfig) -> list[str]:
-    """The root config's own keys (``conf/config.yaml``; no group's): ``seed``, ``workers``, ``pretrain_checkpoint``
-    and ``device`` (:func:`device_problems`)."""
+    """The root config's own keys (``conf/config.yaml``; no group's): ``seed`` (its episode seeds fit in int64),
+    ``threads``, ``workers``, ``pretrain_checkpoint`` and ``device`` (:func:`device_problems`)."""
+    from forsim.budget import MAX_SEED
+
     r = Rules(cfg)
-    r.whole("seed", minimum=0, why="it picks the episode seeds of logs, collection and evaluation")
+    r.whole("seed", minimum=0, maximum=MAX_SEED, why="it picks the episode seeds of logs, collection and evaluation")
+    r.whole("threads", nullable=True, why="torch's intra-op threads; null leaves torch's default")
     r.whole("workers", nullable=True)
     checkpoint = r.get("pretrain_checkpoint", nullable=True)
     if checkpoint:

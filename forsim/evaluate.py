@@ -279,16 +279,11 @@ def play_evaluation(cfg: Any, planner, seeds: list[int], workers: int = 1) -> pd
 
 
 def eval_episodes(cfg: Any) -> int:
-    """The evaluation's episodes: ``budget.eval.episodes``, or on ``world=torch`` (which plays them side by side)
-    ``budget.eval.torch_episodes`` where the budget sets it. Either way the first ones of the seed's evaluation
-    seeds, so a longer evaluation contains the shorter one's episodes."""
-    from omegaconf import OmegaConf
-
+    """The evaluation's episodes: ``budget.eval.episodes`` on either world (a budget's default is per world,
+    ``${forsim.by_world:...}``: ``world=torch`` plays its episodes side by side, so it plays more). The first ones
+    of the seed's evaluation seeds, so a longer evaluation contains the shorter one's episodes."""
     check(stage_problems("eval", cfg.budget.eval))
-    episodes = int(cfg.budget.eval.episodes)
-    if OmegaConf.select(cfg, "world.name") == "torch":
-        episodes = int(OmegaConf.select(cfg, "budget.eval.torch_episodes", default=episodes))
-    return episodes
+    return int(cfg.budget.eval.episodes)
 
 
 def evaluate_stage(cfg: Any, planner, run_dir: Path) -> dict:

@@ -37,7 +37,7 @@ from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-from forsim.config import CONFIG_NAME, CONFIG_PATH, ConfigError, check_overrides, register, validate
+from forsim.config import CONFIG_NAME, CONFIG_PATH, ConfigError, check_overrides, register, renamed_key, validate
 
 log = logging.getLogger("forsim")
 DESCRIBED_GROUPS = ("env", "world", "model", "algo", "rollout", "others", "reward", "budget")
@@ -127,9 +127,11 @@ def run_in_folder(cfg: DictConfig, run_dir: Path) -> dict:
     """Hold ``run_dir`` (:func:`forsim.rundir.open_run`), skip it if complete, else :func:`run` it; a
     successful run removes an earlier attempt's ``FAILED``."""
     from forsim.rows import IDENTITY, LATER_IDENTITY
-    from forsim.rundir import is_complete, open_run
+    from forsim.rundir import is_complete, log_to, open_run
 
-    with open_run(run_dir):  # a busy folder, or another config's, is refused before the heavy imports (12 s)
+    # A busy folder, or another config's, is refused before the heavy imports (12 s); a complete one is reported on
+    # the console only (its run.log stays as its run left it).
+    with open_run(run_dir, log_file=False):
         from forsim.metrics import metric_keys
 
         complete, why = is_complete(run_dir, metric_keys(), [k for k in IDENTITY if k not in LATER_IDENTITY])
@@ -137,9 +139,10 @@ def run_in_folder(cfg: DictConfig, run_dir: Path) -> dict:
             log.info("run folder %s is already complete (metrics.csv is there): nothing to do", run_dir)
             (run_dir / "FAILED").unlink(missing_ok=True)
             return {}
-        if why:
-            log.warning("%s: not complete, recomputing", why)
-        evaluation = run(cfg, run_dir)
+        with log_to(run_dir):
+            if why:
+                log.warning("%s: not complete, recomputing", why)
+            evaluation = run(cfg, run_dir)
         (run_dir / "FAILED").unlink(missing_ok=True)
         return evaluation
 
@@ -173,11 +176,21 @@ def _gist(path: Path) -> str:
 
 
 register()
+_in_job = False  # True while main runs a job: Hydra's errors outside a job are the command's (cli)
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name=CONFIG_NAME)
 def main(cfg: DictConfig) -> None:
-    from forsim.cache import OutOfSpaceError
+    global _in_job
+    _in_job = True
+    try:
+        _job(cfg)
+    finally:
+        _in_job = False
+
+
+def _job(cfg: DictConfig) -> None:
+    from forsim.cache import OutOfSpaceError, ReadOnlyCacheError
     from forsim.rundir import RunFolderError, discard_attempt
 
     hydra_cfg = HydraConfig.get()
@@ -202,7 +215,7 @@ def main(cfg: DictConfig) -> None:
         note = Path(hydra_cfg.sweep.dir) / REFUSED / f"{run_dir.name}.txt"
         note.parent.mkdir(parents=True, exist_ok=True)
         note.write_text(str(err).replace("\n", " "))
-    except OutOfSpaceError as err:
+    except (OutOfSpaceError, ReadOnlyCacheError) as err:  # one line naming the file or cache and the fix
         log.error("%s", err)
         if not sweep:
             sys.exit(1)
@@ -222,5 +235,50 @@ def _mark_failed(run_dir: Path, text: str) -> None:
     atomic_write(run_dir / "FAILED", lambda p: p.write_text(text))
 
 
+def cli() -> None:
+    """``python -m forsim.run``: :func:`main` under Hydra, with Hydra's own config errors (an unknown group choice
+    or key, an override it cannot parse) given the exit code of forsim's (2) and Hydra's message (it lists the valid
+    choices), in a single run and a sweep alike; so is a run or sweep folder that cannot be made (its path named).
+    Hydra reports both with exit code 1; it raises them instead under ``HYDRA_FULL_ERROR`` (set here while it
+    composes and launches). Errors inside a job keep their own handling (:func:`main`; a sweep's failed jobs exit
+    1 from :class:`SweepSummary`)."""
+    import os
+
+    from hydra.errors import CompactHydraException, ConfigCompositionException, OverrideParseException
+    from omegaconf.errors import OmegaConfBaseException
+
+    full = os.environ.get("HYDRA_FULL_ERROR")
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    try:
+        main()
+    except (ConfigCompositionException, OverrideParseException, OmegaConfBaseException) as err:
+        if _in_job:  # raised by a job's own code, not by composing the command's config
+            raise
+        _report(err, full)
+        lines = [str(err)] + ([str(err.__cause__)] if isinstance(err, CompactHydraException)
+                              and isinstance(err.__cause__, OmegaConfBaseException) else [])
+        lines += [hint for arg in sys.argv[1:] if (hint := renamed_key(arg.split("=")[0].lstrip("+~")))]
+        print("\n".join(lines), file=sys.stderr)
+        sys.exit(2)
+    except OSError as err:
+        if _in_job or err.filename is None:
+            raise
+        _report(err, full)
+        print(f"forsim: cannot make the run folder {err.filename}: {err.strerror or err} (give a folder this user "
+              "may write: hydra.run.dir=..., or hydra.sweep.dir=... with -m)", file=sys.stderr)
+        sys.exit(2)
+    finally:
+        if full is None:
+            os.environ.pop("HYDRA_FULL_ERROR", None)
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = full
+
+
+def _report(err: BaseException, full: str | None) -> None:
+    """The whole traceback, where the user asked Hydra for it (``HYDRA_FULL_ERROR=1``)."""
+    if full not in (None, "", "0"):
+        traceback.print_exception(err)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

@@ -12,7 +12,8 @@ accepted. :func:`open_run` then, under the folder's lock:
    folder whose ``.hydra/config.yaml`` records another config (every key but ``IGNORED_KEYS``) is refused
    (:class:`RunFolderMismatch`, naming the differing keys) when it holds results of that config (anything
    beyond its records: ``.hydra/``, ``run.log``, ``FAILED``, the lock); the folder is left as it was. With
-   the same config, the first ``.hydra/`` stays: it describes what ran.
+   the same config, the first ``.hydra/`` stays once the folder holds results (it describes what ran); before that,
+   this attempt's record replaces it (keys of ``IGNORED_KEYS`` included).
 3. **Completion.** A folder is complete when ``metrics.csv`` is readable and has every metric and
    identity column (:func:`is_complete`); anything less is recomputed, with a warning.
 
@@ -153,25 +154,27 @@ def _adopt_provenance(run_dir: Path, pending: Path) -> None:
         return
     if (recorded / "config.yaml").exists():
         diff = config_differences(read_config(recorded / "config.yaml"), read_config(attempt))
-        if not diff:
+        results = holds_results(run_dir)
+        if not diff and results:  # the first record stays: it describes what ran
             return
-        if holds_results(run_dir):
+        if diff and results:
             raise RunFolderMismatch(
                 f"run folder {run_dir} holds a run with another config; refusing to mix them. Differences:\n  "
                 + "\n  ".join(diff) + "\nUse a new folder (hydra.run.dir=...) or the command that made it "
                 f"(its overrides: {recorded / 'overrides.yaml'}).")
-        log.warning("run folder %s held no results of its recorded config; recording this one", run_dir)
-        shutil.rmtree(recorded)
+        if diff:
+            log.warning("run folder %s held no results of its recorded config; recording this one", run_dir)
+        shutil.rmtree(recorded)  # no results yet: this attempt's record (its threads, workers, ...) is what runs
     os.replace(pending, recorded)
 
 
 @contextmanager
 def open_run(run_dir: Path, log_file: bool = True) -> Iterator[Path]:
-    """Hold ``run_dir`` for one run (lock, provenance; module docstring) and log to ``run.log`` inside
-    it. Always removes this attempt's pending config, and ``run_dir`` itself if it is left empty."""
+    """Hold ``run_dir`` for one run (lock, provenance; module docstring) and, with ``log_file``, log to ``run.log``
+    inside it (:func:`log_to`). Always removes this attempt's pending config, and ``run_dir`` itself if it is left
+    empty."""
     run_dir = Path(run_dir)
     pending = pending_dir(run_dir)
-    handler = None
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         with _lock(run_dir):
@@ -180,15 +183,25 @@ def open_run(run_dir: Path, log_file: bool = True) -> Iterator[Path]:
                     shutil.rmtree(stale, ignore_errors=True)
             _adopt_provenance(run_dir, pending)
             if log_file:
-                handler = logging.FileHandler(run_dir / "run.log")
-                handler.setFormatter(logging.Formatter(LOG_FORMAT))
-                logging.getLogger().addHandler(handler)
-            yield run_dir
+                with log_to(run_dir):
+                    yield run_dir
+            else:
+                yield run_dir
     finally:
-        if handler is not None:
-            logging.getLogger().removeHandler(handler)
-            handler.close()
         discard_attempt(run_dir)
+
+
+@contextmanager
+def log_to(run_dir: Path) -> Iterator[None]:
+    """Log to ``<run_dir>/run.log`` (appending) while the block runs."""
+    handler = logging.FileHandler(Path(run_dir) / "run.log")
+    handler.setFormatter(logging.Formatter(LOG_FORMAT))
+    logging.getLogger().addHandler(handler)
+    try:
+        yield
+    finally:
+        logging.getLogger().removeHandler(handler)
+        handler.close()
 
 
 def discard_attempt(run_dir: Path) -> None:

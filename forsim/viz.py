@@ -595,7 +595,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     g.add_argument("--scenario", default=None, help="under env=mix: the first evaluation seed of this scenario")
     g.add_argument("--duration", type=float, default=None)
     g.add_argument("--every", type=int, default=1, help="keep every n-th 10 Hz frame")
-    g.add_argument("--out", default="episode.gif")
+    g.add_argument("--out", default=None, help="the GIF (default: episode.gif in the --run folder, else here)")
     g.add_argument("overrides", nargs="*")
     c = sub.add_parser("curves", help="a run's fine-tuning scalars")
     c.add_argument("run")
@@ -609,11 +609,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     elif args.command == "gif":
         from forsim.demos import episode_seeds
 
+        if args.run is not None and not (Path(args.run) / ".hydra" / "overrides.yaml").is_file():
+            what = ("no such folder" if not Path(args.run).is_dir()
+                    else "not a forsim run folder (no .hydra/overrides.yaml)")
+            g.error(f"--run {args.run}: {what}")
         cfg = _compose(args.overrides, args.run)
         seed = args.seed if args.seed is not None else episode_seeds("eval", int(cfg.seed), 1)[0]
         if args.scenario is not None and args.seed is None:
             seed = first_seed_of(cfg, args.scenario)
-        path = save_episode_gif(cfg, _planner_of_run(cfg, args.run), args.out, seed, args.duration, args.every)
+        out = args.out or (Path(args.run) / "episode.gif" if args.run is not None else "episode.gif")
+        path = save_episode_gif(cfg, _planner_of_run(cfg, args.run), out, seed, args.duration, args.every)
     else:
         path = plot_training_curves(args.run)
     print(path)

@@ -71,6 +71,55 @@ def test_impossible_values_name_their_key(override, key):
         validate(cfg)
 
 
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("threads=-2", "threads=-2 must be a whole number (>= 1)"),
+        ("threads=0", "threads=0 must be a whole number (>= 1)"),
+        ("budget.eval.episodes=100000000", "budget.eval.episodes=100000000 must be a whole number (>= 1, <= 500_000)"),
+        ("budget.probe.episodes=100001", "budget.probe.episodes=100001 must be a whole number (>= 1, <= 100_000)"),
+        ("budget.demos.episodes=400000", "budget.demos.episodes=400000 must be a whole number (>= 1, <= 399_999)"),
+        ("budget.pretrain.patience=0", "budget.pretrain.patience=0 must be a whole number (>= 1)"),
+        ("budget.pretrain.lr=-1", "budget.pretrain.lr=-1 must be > 0"),
+        ("budget.pretrain.radius=0", "budget.pretrain.radius=0 must be > 0"),
+        ("seed=10000000000000", "seed=10000000000000 must be a whole number (>= 0, <= 9_223_372_036_853)"),
+    ],
+)
+def test_values_that_torch_or_numpy_would_refuse_are_config_errors(override, message):
+    """Each of these used to fail (or be ignored) only once a stage ran, after the run folder was made."""
+    with pytest.raises(ConfigError) as err:
+        validate(make(override))
+    assert message in str(err.value)
+    validate(make("threads=1", "budget.eval.episodes=500000", "budget.demos.episodes=399999", "seed=9223372036853"))
+
+
+def test_one_evaluation_key_on_both_worlds_with_each_budgets_counts():
+    from forsim.evaluate import eval_episodes
+
+    counts = {"tiny": (1, 2), "small": (50, 200), "paper": (200, 1000)}  # (highway_env, torch): as before the merge
+    for budget, (on_highway_env, on_torch) in counts.items():
+        assert eval_episodes(make(f"budget={budget}", "world=highway_env")) == on_highway_env
+        assert eval_episodes(make(f"budget={budget}", "world=torch")) == on_torch
+        assert eval_episodes(make(f"budget={budget}")) == on_torch  # world=auto on the highway: torch
+        assert eval_episodes(make(f"budget={budget}", "env=roundabout")) == on_highway_env
+    for world in ("torch", "highway_env"):  # a count given holds on either world
+        assert eval_episodes(make("budget.eval.episodes=7", f"world={world}")) == 7
+
+
+def test_an_old_config_with_torch_episodes_names_the_new_key():
+    from omegaconf import open_dict
+
+    from forsim.config import check_overrides
+
+    cfg = make()
+    with open_dict(cfg):
+        cfg.budget.eval.torch_episodes = 200
+    with pytest.raises(ConfigError, match=r"budget\.eval\.torch_episodes is no longer read: use budget\.eval\."):
+        validate(cfg)
+    with pytest.raises(ConfigError, match=r"torch_episodes is no longer read: use budget\.eval\.episodes"):
+        check_overrides(["+budget.eval.torch_episodes=5"])
+
+
 def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "forsim.run", *args], cwd=cwd, capture_output=True,
                           text=True, timeout=120)
@@ -98,6 +147,33 @@ def test_unknown_key_fails_before_work(tmp_path):
     res = run_cli("env.lanes=3", cwd=tmp_path)
     assert res.returncode != 0 and "env.lanes" in res.stderr
     assert not (tmp_path / "outputs").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["experiment=forsimm"], "Could not find 'experiment/forsimm'"),  # an unknown group choice
+        (["algo=RIFT"], "Could not find 'algo/RIFT'"),
+        (["env=Highway"], "Could not find 'env/Highway'"),
+        (["budget=tinyy"], "Could not find 'budget/tinyy'"),
+        (["others=nothing"], "Could not find 'others/nothing'"),
+        (["budget.eval.episode=3"], "Could not override 'budget.eval.episode'"),  # an unknown key
+        (["budget.eval.torch_episodes=5"], "budget.eval.torch_episodes is no longer read: use budget.eval.episodes"),
+        (["algo=["], "no viable alternative at input '['"),  # bad override syntax
+        (["+budget.eval.episode=3"], "budget.eval.episode: added with '+', but no code reads it"),
+        (["-m", "algo=il,RIFT", "hydra/launcher=basic"], "Could not find 'algo/RIFT'"),  # a sweep's job
+        (["-m", "budget.eval.episode=3"], "Could not override 'budget.eval.episode'"),
+    ],
+)
+@pytest.mark.slow
+def test_every_config_error_exits_2_with_its_message(args, message, tmp_path):
+    res = run_cli(*args, "hydra.run.dir=run", "hydra.sweep.dir=sweep", cwd=tmp_path)
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert message in res.stdout + res.stderr
+    assert "Traceback" not in res.stderr
+    assert not (tmp_path / "run").exists()
+    # a sweep's jobs are composed once Hydra's sweeper wrote the sweep's multirun.yaml: no job folder is made
+    assert not [p for p in (tmp_path / "sweep").glob("*") if p.name != "multirun.yaml"]
 
 
 @pytest.mark.slow

@@ -79,6 +79,7 @@ def test_evaluation_in_worker_processes_logs_what_one_process_does(tiny_cfg, tin
     pd.testing.assert_frame_equal(one, two)
 
 
+@pytest.mark.slow
 def test_the_parquet_log_reads_back_as_written_and_an_old_runs_csv_log_alike(tiny_cfg, tiny_pretrained, tmp_path,
                                                                              one_thread):
     from forsim.evaluate import play_evaluation

@@ -290,6 +290,7 @@ def test_feasibility_cache_of_another_config_is_rebuilt_with_a_message(cache_dir
     assert torch.load(path, weights_only=False)["key"]["feasibility"]["delta"] == 0.1
 
 
+@pytest.mark.slow
 def test_feasibility_cache_ignores_the_run_seed(cache_dir):
     assert feasibility_path(frea_cfg(cache_dir, "seed=0")) == feasibility_path(frea_cfg(cache_dir, "seed=2"))
     assert feasibility_path(frea_cfg(cache_dir)) != feasibility_path(frea_cfg(cache_dir, "algo.feasibility.delta=0.5"))
@@ -370,7 +371,7 @@ def test_tiny_frea_runs_end_to_end_and_writes_every_metric(cache_dir, tmp_path, 
     assert metrics[["CPK", "ORR", "RP", "R"]].notna().all(axis=None)  # 2D-TTC may be NaN in one short episode
     assert metrics.algo[0] == "frea" and metrics.experiment[0] == "frea"
     assert row_of("I", metrics.iloc[0].to_dict()).key == "frea"
-    assert out["episodes"] == eval_episodes(cfg) == cfg.budget.eval.torch_episodes  # the default world: torch
+    assert out["episodes"] == eval_episodes(cfg) == cfg.budget.eval.episodes == 2  # the default world: torch (tiny: 2)
     scalars = tmp_path / "finetune" / "scalars"
     for name in ("frea/reward_mean", "frea/unsafe_ratio", "loss_objective", "loss_critic", "loss_entropy"):
         values = pd.read_csv(scalars / f"{name}.csv", header=None)[1]

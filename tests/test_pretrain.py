@@ -108,6 +108,7 @@ def test_missing_or_corrupt_checkpoint_fails_clearly(tmp_path, tiny_cfg):
         pretrain.load_checkpoint(bad, tiny_cfg.model)
 
 
+@pytest.mark.slow
 def test_rebuilding_a_corrupt_cache_entry_starts_its_logs_afresh(tmp_path, tiny_cfg, tiny_logs):
     cfg = compose_cfg("budget=tiny", f"cache_dir={tmp_path}", "budget.pretrain.epochs=1")
     pretrain.load_or_pretrain(cfg, tiny_logs, progress=False)

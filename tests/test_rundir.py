@@ -146,7 +146,7 @@ def test_failed_then_fixed_sweep_job_and_the_sweep_exit_code(tmp_path, cache_dir
 
 
 @pytest.mark.parametrize(("override", "message"), [
-    ("seed=-5", "seed=-5 must be a whole number (>= 0)"),
+    ("seed=-5", "seed=-5 must be a whole number (>= 0, <= 9_223_372_036_853)"),
     ("pretrain_checkpoint=/no/such/file.pt", "pretrain_checkpoint=/no/such/file.pt: no such file"),
     ("+budget.finetune.nonsense=1", "budget.finetune.nonsense: added with '+', but no code reads it"),
 ])
@@ -241,3 +241,48 @@ def test_a_fresh_start_drops_a_killed_attempts_scalars(cache_dir, tiny_pretraine
     FineTuner(cfg, tiny_pretrained, tmp_path, progress=False).run()
     text = (scalars / "rows.csv").read_bytes()
     assert text.count(b"\n") == 1 and b"\r" not in text and not text.startswith(b"1,99.0")
+
+
+@pytest.mark.slow
+def test_a_value_torch_would_refuse_leaves_no_folder(tmp_path, cache_dir):
+    """threads=-2 used to fail inside torch after the folder was made (.hydra/, .run.lock, run.log left)."""
+    res = cli("algo=il", "budget=tiny", "threads=-2", f"cache_dir={cache_dir}", "hydra.run.dir=run", cwd=tmp_path,
+              timeout=120)
+    assert res.returncode == 2 and "threads=-2 must be a whole number (>= 1)" in res.stdout + res.stderr
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_an_unwritable_run_folder_is_one_line_naming_it(tmp_path):
+    (tmp_path / "file").write_text("not a folder")  # stops root as well as a user (a read-only folder would not)
+    res = cli("algo=il", "budget=tiny", "hydra.run.dir=file/run", cwd=tmp_path, timeout=120)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "cannot make the run folder file/run" in res.stderr, res.stderr[-2000:]
+
+
+def test_a_complete_folder_is_not_logged_into(tmp_path, monkeypatch):
+    """A complete folder's rerun reports on the console only: its run.log stays as its run left it."""
+    import forsim.rundir
+    from forsim.run import run_in_folder
+
+    monkeypatch.setattr(forsim.rundir, "is_complete", lambda *args: (True, ""))
+    (tmp_path / "run.log").write_text("the run's log\n")
+    assert run_in_folder(None, tmp_path) == {}
+    assert (tmp_path / "run.log").read_text() == "the run's log\n"
+
+
+def test_a_record_without_results_is_replaced_by_the_attempts(tmp_path):
+    """A folder that holds no results yet takes this attempt's .hydra/ (its threads), not the failed one's."""
+    from forsim.rundir import pending_dir
+
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text("seed: 0\nthreads: 3\n")
+    (run / ".hydra" / "overrides.yaml").write_text("- threads=3\n")
+    pending = pending_dir(run)
+    pending.mkdir()
+    (pending / "config.yaml").write_text("seed: 0\nthreads: 1\n")
+    (pending / "overrides.yaml").write_text("- threads=1\n")
+    with open_run(run, log_file=False):
+        pass
+    assert (run / ".hydra" / "overrides.yaml").read_text() == "- threads=1\n"

@@ -30,6 +30,6 @@ def test_the_main_job_runs_tiny_in_process_and_writes_its_folder(cache_dir, tiny
         assert math.isfinite(row[key]) and row[key] == evaluation[key], key
     assert len(read_eval_log(tmp_path)) > 0
     episodes = pd.read_csv(tmp_path / "episode_metrics.csv")
-    assert len(episodes) == cfg.budget.eval.torch_episodes  # world=auto took the batched world on the highway
+    assert len(episodes) == cfg.budget.eval.episodes == 2  # world=auto took the batched world (tiny: 2 episodes there)
     assert (tmp_path / "finetune.pt").exists() and (tmp_path / "training_curves.png").exists()
     assert run_in_folder(cfg, tmp_path) == {}  # a complete folder is reported complete, not run again

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from forsim.config import compose, group_choices, sweep_names
+from forsim.config import compose, group_choices, register, sweep_names
 from forsim.rows import ROWS, presets_of, row_of, run_identity
 
 from .conftest import compose_cfg
@@ -70,6 +70,7 @@ def _assert_presets_x_3_seeds(params, presets) -> None:
 def test_the_command_line_prints_a_sweeps_parameters(tmp_path):
     res = cli("sweep=main", "--cfg", "hydra", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
+    register()  # the printed config keeps ${forsim.presets:I}: forsim's resolvers read it
     _assert_presets_x_3_seeds(OmegaConf.create(res.stdout).hydra.sweeper.params, presets_of(["I"]))
 
 
@@ -98,8 +99,9 @@ def test_two_job_tiny_sweep_runs_and_rerun_skips_finished(launcher, tmp_path, ca
     if failing:
         again = cli(*args, cwd=tmp_path)
         assert again.returncode == 1
-        logs = "".join((run / "run.log").read_text() for run in runs)
-        assert logs.count("already complete") == 2
+        logs = {run: (run / "run.log").read_text() for run in runs}
+        assert (again.stdout + again.stderr).count("already complete") == 2  # said on the console
+        assert all("already complete" not in text for text in logs.values())  # a complete run's log is untouched
 
 
 def test_every_sweep_file_is_tested():

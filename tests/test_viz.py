@@ -105,3 +105,28 @@ def test_paradigms_command_picks_a_driving_log_state(tiny_cfg, tiny_logs, tiny_p
     assert 0 < len(states) <= 4
     assert (tiny_logs["scene"].role[states, agents] == 2).all()  # background vehicles
     png_ok(paradigms_command(tiny_cfg, tmp_path / "p.png", pool=3))
+
+
+def test_gif_of_a_missing_run_folder_says_so(tmp_path, capsys):
+    from forsim.viz import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["gif", "--run", str(tmp_path / "no_such_run")])
+    assert exit_.value.code == 2
+    assert f"--run {tmp_path / 'no_such_run'}: no such folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["gif", "--run", str(tmp_path)])
+    assert "not a forsim run folder" in capsys.readouterr().err
+
+
+def test_gif_goes_into_the_run_folder_by_default(tmp_path, monkeypatch):
+    import forsim.viz
+
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "overrides.yaml").write_text("- budget=tiny\n")
+    written = []
+    monkeypatch.setattr(forsim.viz, "_planner_of_run", lambda cfg, run: None)
+    monkeypatch.setattr(forsim.viz, "save_episode_gif", lambda cfg, planner, path, *args: written.append(path) or path)
+    assert forsim.viz.main(["gif", "--run", str(run), "--seed", "500000"]) == 0
+    assert written == [run / "episode.gif"]

@@ -19,9 +19,11 @@ probe:                   # held-out states on which fine-tuning's movement is me
   duration: 20.0          # [s] per probe episode
   states: 512             # at most this many (state, vehicle) pairs
 eval:
-  episodes: 50            # shared by every row of a seed (the same evaluation seeds): paired comparisons
+  # episodes per world (forsim.by_world), the first ones of the run seed's evaluation seeds; a number given
+  # (budget.eval.episodes=N) holds on either world. world=torch plays its episodes side by side. Shared by every
+  # row of a seed (the same evaluation seeds): paired comparisons.
+  episodes: "${forsim.by_world:{highway_env: 50, torch: 200}}"
   duration: 40.0
-  torch_episodes: 200         # on world=torch (its episodes side by side): the first of the same seeds
 frea:                    # algo=frea's own stages (forsim.frea): what is left of ~10 min once the evaluation above ran (highway-env)
   feasibility:
     steps: 300            # decision steps of AV transitions logged for the feasibility model

@@ -19,9 +19,10 @@ probe:                   # held-out states on which fine-tuning's movement is me
   duration: 4.0           # [s] per probe episode
   states: 64              # at most this many (state, vehicle) pairs
 eval:
-  episodes: 1
+  # episodes per world (forsim.by_world), the first ones of the run seed's evaluation seeds; a number given
+  # (budget.eval.episodes=N) holds on either world. world=torch plays its episodes side by side.
+  episodes: "${forsim.by_world:{highway_env: 1, torch: 2}}"
   duration: 8.0
-  torch_episodes: 2           # on world=torch (its episodes side by side): the first of the same seeds
 frea:                    # algo=frea's own stages (forsim.frea)
   feasibility:
     steps: 24             # decision steps of AV transitions logged for the feasibility model
