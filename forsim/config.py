@@ -107,14 +107,42 @@ def compose(overrides: Sequence[str] = (), return_hydra_config: bool = False) ->
     """The run config ``python -m forsim.run <overrides>`` would get (not validated: call
     :func:`validate`). ``return_hydra_config`` keeps the ``hydra`` node (e.g. a sweep's params).
 
-    Each call returns a config of its own (a copy: the caller may change it). The run configs are remembered per
-    ``overrides`` for the process: Hydra reads and merges some twenty YAML files per composition (about 0.2 s),
-    and tables, figures, benchmarks and tests compose the same configs again and again; the config files do not
-    change while a process runs, and interpolations (``${oc.env:FORSIM_CACHE,...}``) stay unresolved in the copy.
-    The ``hydra`` node holds the process's runtime (its working directory), so those are composed afresh."""
+    Each call returns a config of its own (a copy: the caller may change it). Hydra reads and merges some twenty
+    YAML files per composition (about 0.2 s), and tables, figures, benchmarks and tests compose the same configs
+    again and again with a few keys changed, so a composition is done as Hydra does it, in its two steps, the
+    first remembered for the process: the group choices (``algo=rift``, ``+experiment=...``) compose the defaults
+    list, once per distinct set (:func:`_remembered_compose`); the key overrides (``model.horizon=8``,
+    ``+key=v``, ``~key``) are then applied to a copy by Hydra's own ``_apply_overrides_to_config``, the function
+    its composition ends with (``tests/test_config.py`` checks the two paths give equal configs). The config files
+    do not change while a process runs, and interpolations (``${oc.env:FORSIM_CACHE,...}``) stay unresolved. The
+    ``hydra`` node holds the process's runtime (its working directory), so it and ``hydra.*`` overrides are
+    composed afresh."""
     if return_hydra_config:
         return _hydra_compose(tuple(overrides), True)
-    return copy.deepcopy(_remembered_compose(tuple(overrides)))
+    choices, keys = _split_overrides(overrides)
+    cfg = copy.deepcopy(_remembered_compose(choices))
+    if keys:
+        from hydra._internal.config_loader_impl import ConfigLoaderImpl
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+
+        ConfigLoaderImpl._apply_overrides_to_config(OverridesParser.create().parse_overrides(list(keys)), cfg)
+    return cfg
+
+
+def _split_overrides(overrides: Sequence[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``overrides`` as (what composes the defaults list, what sets keys of the composed config), each in its
+    order: a key override names a key path (``a.b``, a root key such as ``seed``), not a config group, a package
+    (``@``) or the ``hydra`` node; anything else (and a sweep, which compose refuses) goes to Hydra whole."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    groups = set(config_groups())
+    choices, keys = [], []
+    for line, o in zip(overrides, OverridesParser.create().parse_overrides(list(overrides)), strict=True):
+        name = o.key_or_group
+        is_key = ("/" not in name and "@" not in name and o.package is None and not o.is_sweep_override()
+                  and name not in groups and name.split(".")[0] != "hydra")
+        (keys if is_key else choices).append(line)
+    return tuple(choices), tuple(keys)
 
 
 @functools.lru_cache(maxsize=256)

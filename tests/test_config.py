@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 
 from forsim.config import ConfigError, compose, group_choices, validate
 
@@ -238,3 +239,23 @@ def test_the_config_check_imports_no_torch(tmp_path):
     res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("overrides", [
+    ["budget=tiny", "cache_dir=/tmp/x", "seed=3"],
+    ["model.horizon=8", "algo=ppo"],  # a key before a choice: Hydra applies keys after the defaults list
+    ["algo=frea", "algo.feasibility.delta=0.2", "++budget.finetune.nonsense=1", "~budget.eval.duration"],
+    ["budget=paper", "model=small", "rollout.replan_period=1.0"],
+])
+def test_compose_in_two_steps_equals_hydras_composition(overrides):
+    """compose() composes the group choices once and applies the key overrides to a copy (forsim.config.compose):
+    the same config, flags included, as Hydra's own composition of the whole list."""
+    from forsim.config import _hydra_compose
+
+    mine, hydras = compose(overrides), _hydra_compose(tuple(overrides), False)
+    assert OmegaConf.to_yaml(mine) == OmegaConf.to_yaml(hydras)
+    assert OmegaConf.is_struct(mine) and OmegaConf.is_struct(hydras)
+    mine.seed = 99  # a copy per call: changing one changes no later composition
+    assert compose(overrides).seed == hydras.seed
+    with pytest.raises(Exception, match="Could not override 'budget.eval.episode'"):
+        compose([*overrides, "budget.eval.episode=3"])
