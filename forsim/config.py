@@ -319,7 +319,25 @@ def cross_problems(cfg: DictConfig) -> list[str]:
         if _whole(worlds) and _whole(steps) and steps % worlds:
             r.add(f"budget.finetune.steps_per_iteration={steps} is not a multiple of "
                   f"budget.finetune.torch_worlds={worlds}: each world collects the same number of steps")
+    if lookup(cfg, "algo.recipe") != "frea":  # FREA builds no driving logs
+        r.problems += _road_draw_problems(cfg)
     return r.problems
+
+
+def _road_draw_problems(cfg: DictConfig) -> list[str]:
+    """The driving logs' domain draws a road for every scenario the run plays (``demos.road.<scenario>``, where the
+    domain draws roads: ``demos=human``), so that a scenario added to ``conf/env`` without its draws is refused here,
+    not in the demos stage (:func:`forsim.envs.world._road_spec` says the same there)."""
+    roads = lookup(cfg, "demos.road")
+    if not roads or roads is MISSING:  # demos=matched: the world's own roads
+        return []
+    mix = lookup(cfg, "env.mix")
+    played = ([k for k, w in mix.items() if _number(w) and w > 0] if mix and mix is not MISSING
+              else [lookup(cfg, "env.name")])
+    domain = lookup(cfg, "demos.name")
+    return [f"demos={domain} draws no road for the scenario {name!r} (it has {sorted(roads)}): add road.{name} to "
+            f"conf/demos/{domain}.yaml (highway-env config keys of that scenario), or road.{name}: null to keep its "
+            "road" for name in played if name not in roads]
 
 
 def _number(value) -> bool:

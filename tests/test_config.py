@@ -259,3 +259,21 @@ def test_compose_in_two_steps_equals_hydras_composition(overrides):
     assert compose(overrides).seed == hydras.seed
     with pytest.raises(Exception, match="Could not override 'budget.eval.episode'"):
         compose([*overrides, "budget.eval.episode=3"])
+
+
+@pytest.mark.parametrize("env", ["highway", "mix"])
+def test_a_scenario_without_road_draws_in_the_logs_domain_is_refused_before_any_work(env):
+    """demos=human draws each scenario's road (conf/demos/human.yaml road.<scenario>): a scenario without them is a
+    config error naming the key, not a failure in the demos stage; demos=matched keeps the world's roads."""
+    from omegaconf import open_dict
+
+    cfg = make(f"env={env}", "demos=human")
+    with open_dict(cfg):
+        del cfg.demos.road["highway"]
+    with pytest.raises(ConfigError, match=r"demos=human draws no road for the scenario 'highway'.*add road\.highway"):
+        validate(cfg)
+    validate(make(f"env={env}", "demos=matched"))
+    frea = make(f"env={env}", "algo=frea")  # FREA builds no driving logs
+    with open_dict(frea):
+        del frea.demos.road["highway"]
+    validate(frea)
