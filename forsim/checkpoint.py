@@ -26,6 +26,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from forsim.cache import atomic_write, config_hash
+from forsim.config import IGNORED_KEYS
 
 # The entries every checkpoint has besides its trainer's own.
 COMMON = ("version", "key", "iteration", "metrics", "rng")
@@ -40,7 +41,8 @@ class Stateful(Protocol):
 def run_key(cfg: DictConfig) -> str:
     """Hash of everything that determines the fine-tuning result (a resumed run must match it)."""
     plain = OmegaConf.to_container(cfg, resolve=True)
-    plain.pop("cache_dir", None), plain.pop("threads", None), plain.pop("workers", None)
+    for key in IGNORED_KEYS:  # the keys that change no result (forsim.config)
+        plain.pop(key, None)
     return config_hash(plain)
 
 

@@ -67,8 +67,14 @@ def check(problems: Sequence[str]) -> None:
         raise ConfigError(invalid_config(problems))
 
 
-def _number(value) -> bool:
+def is_number(value) -> bool:
+    """A number, not a bool."""
     return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def is_whole(value, minimum: int = 1) -> bool:
+    """A whole number ``>= minimum``, not a bool."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= minimum
 
 
 class Rules:
@@ -111,21 +117,21 @@ class Rules:
               maximum: int | None = None):
         """A whole number ``>= minimum`` (and ``<= maximum`` where given; not a bool)."""
         bound = f">= {minimum}" if maximum is None else f">= {minimum}, <= {maximum:_}"
-        return self._rule(key, nullable, lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= minimum
+        return self._rule(key, nullable, lambda v: is_whole(v, minimum)
                           and (maximum is None or v <= maximum),
                           f"must be a whole number ({bound}){f' ({why})' if why else ''}", optional)
 
     def positive(self, key: str, nullable: bool = False):
         """A number ``> 0``."""
-        return self._rule(key, nullable, lambda v: _number(v) and v > 0, "must be > 0")
+        return self._rule(key, nullable, lambda v: is_number(v) and v > 0, "must be > 0")
 
     def number(self, key: str, nullable: bool = False):
         """Any number (not a bool)."""
-        return self._rule(key, nullable, _number, "must be a number")
+        return self._rule(key, nullable, is_number, "must be a number")
 
     def fraction(self, key: str, closed: bool = False, nullable: bool = False):
         """A number in ``(0, 1)``, or ``(0, 1]`` where ``closed``."""
-        return self._rule(key, nullable, lambda v: _number(v) and (0.0 < v <= 1.0 if closed else 0.0 < v < 1.0),
+        return self._rule(key, nullable, lambda v: is_number(v) and (0.0 < v <= 1.0 if closed else 0.0 < v < 1.0),
                           f"must be in (0, 1{']' if closed else ')'}")
 
     def one_of(self, key: str, choices: Sequence, nullable: bool = False):

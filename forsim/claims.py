@@ -87,10 +87,6 @@ class Part:
     baseline: Row | None = None
     factor: float = 1.0
 
-    @property
-    def statistic(self) -> str:
-        return self.describe()
-
     def describe(self, label: Callable[[Row], str] = lambda row: row.label) -> str:
         """The statistic in words, each row named by ``label`` (a line's label where the rows have configs)."""
         if self.baseline is None:

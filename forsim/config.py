@@ -26,9 +26,11 @@ from importlib import resources
 
 from omegaconf import DictConfig, OmegaConf
 
-from forsim.checks import MISSING, ConfigError, Rules, check, lookup
-from forsim.plain import to_plain  # noqa: F401 - moved to forsim.plain (a leaf module); kept for old importers
+from forsim.checks import MISSING, ConfigError, Rules, check, is_number, is_whole, lookup
 
+# Keys that do not change what a run computes (where caches live, how many threads and processes it uses): left
+# out of a run's key (forsim.checkpoint), of the run-folder comparison (forsim.rundir) and of the tables' configs.
+IGNORED_KEYS = ("cache_dir", "threads", "workers")
 CONFIG_MODULE = "forsim.conf"
 CONFIG_PATH = f"pkg://{CONFIG_MODULE}"
 CONFIG_NAME = "config"
@@ -299,13 +301,13 @@ def cross_problems(cfg: DictConfig) -> list[str]:
     r = Rules(cfg)
     dt = lookup(cfg, "env.dt")
     replan = r.positive("rollout.replan_period")
-    if _number(dt) and dt > 0:
+    if is_number(dt) and dt > 0:
         for key, value in (("env.decision_period", lookup(cfg, "env.decision_period")),
                            ("rollout.replan_period", replan)):
-            if _number(value) and value > 0 and not _multiple_of(value, dt):
+            if is_number(value) and value > 0 and not _multiple_of(value, dt):
                 r.add(f"{key}={value} is not a multiple of env.dt={dt} (use e.g. {key}={5 * dt:g})")
     frames, history = lookup(cfg, "model.history_frames"), lookup(cfg, "env.scene.history")
-    if _whole(frames) and _whole(history) and frames > history:
+    if is_whole(frames) and is_whole(history) and frames > history:
         r.add(f"model.history_frames={frames} exceeds env.scene.history={history}: the scenes keep "
               f"{history} frames per agent (lower model.history_frames or raise env.scene.history)")
     if lookup(cfg, "world.name") == "torch":
@@ -316,7 +318,7 @@ def cross_problems(cfg: DictConfig) -> list[str]:
             r.add(f"world=torch models env={'|'.join(COVERED)}, not env={scenario} (its lanes or junction rules "
                   "stay with highway-env): use world=highway_env with it")
         worlds, steps = lookup(cfg, "budget.finetune.torch_worlds"), lookup(cfg, "budget.finetune.steps_per_iteration")
-        if _whole(worlds) and _whole(steps) and steps % worlds:
+        if is_whole(worlds) and is_whole(steps) and steps % worlds:
             r.add(f"budget.finetune.steps_per_iteration={steps} is not a multiple of "
                   f"budget.finetune.torch_worlds={worlds}: each world collects the same number of steps")
     if lookup(cfg, "algo.recipe") != "frea":  # FREA builds no driving logs
@@ -332,20 +334,12 @@ def _road_draw_problems(cfg: DictConfig) -> list[str]:
     if not roads or roads is MISSING:  # demos=matched: the world's own roads
         return []
     mix = lookup(cfg, "env.mix")
-    played = ([k for k, w in mix.items() if _number(w) and w > 0] if mix and mix is not MISSING
+    played = ([k for k, w in mix.items() if is_number(w) and w > 0] if mix and mix is not MISSING
               else [lookup(cfg, "env.name")])
     domain = lookup(cfg, "demos.name")
     return [f"demos={domain} draws no road for the scenario {name!r} (it has {sorted(roads)}): add road.{name} to "
             f"conf/demos/{domain}.yaml (highway-env config keys of that scenario), or road.{name}: null to keep its "
             "road" for name in played if name not in roads]
-
-
-def _number(value) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _whole(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
 
 
 def validate(cfg: DictConfig) -> None:

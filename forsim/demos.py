@@ -55,9 +55,6 @@ log = logging.getLogger(__name__)
 # Bump when the logs' content or layout changes: old cache files then fail to load. 2: Scene.lane_branches;
 # 3: no U-turn successors at the intersection's outer nodes; 4: Scene.agent_route, the road draws per scenario.
 DEMOS_VERSION = 4
-# The seed ranges of a run seed (forsim.budget, where the config check reads them): training seeds (driving logs,
-# then collection), the probe set's, evaluation's.
-EVAL_OFFSET = SEED_OFFSETS["eval"]
 
 
 def episode_seeds(kind: str, seed: int, n: int) -> list[int]:

@@ -158,21 +158,16 @@ class SweepSummary(Callback):
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
-        lines = [f"{p.parent}: {_gist(p)}" for p in sorted(sweep_dir.glob("*/FAILED"))]
+        from forsim.rundir import failed_gist
+
+        lines = [f"{p.parent}: {failed_gist(p)}" for p in sorted(sweep_dir.glob("*/FAILED"))]
         notes = sweep_dir / REFUSED
-        lines += [f"{sweep_dir / p.stem}: {_gist(p)}" for p in sorted(notes.glob("*.txt"))]
+        lines += [f"{sweep_dir / p.stem}: {failed_gist(p)}" for p in sorted(notes.glob("*.txt"))]
         shutil.rmtree(notes, ignore_errors=True)
         if lines:
             print(f"forsim sweep {sweep_dir}: {len(lines)} job(s) failed (each folder's FAILED holds its "
                   "traceback):\n  " + "\n  ".join(lines), file=sys.stderr)
             sys.exit(1)
-
-
-def _gist(path: Path) -> str:
-    """One line of a ``FAILED`` file: a config error's problems, else the exception (the last line)."""
-    lines = path.read_text().strip().splitlines()
-    problems = [line.strip()[2:] for line in lines if line.startswith("  - ")]
-    return "; ".join(problems) if problems else (lines[-1] if lines else "?")
 
 
 register()

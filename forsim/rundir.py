@@ -33,15 +33,21 @@ from pathlib import Path
 from filelock import FileLock, Timeout
 from omegaconf import OmegaConf
 
-from forsim.config import read_config
+from forsim.config import IGNORED_KEYS, read_config
 
 log = logging.getLogger(__name__)
 
 PENDING_PREFIX = ".hydra-pending-"
 LOCK, PID = ".run.lock", ".run.pid"
 RECORDS = {".hydra", "run.log", "FAILED", LOCK, PID}  # what a folder holds besides results
-# Keys that do not change what a run computes (where caches live, how many threads and processes it uses).
-IGNORED_KEYS = ("cache_dir", "threads", "workers")
+
+
+def failed_gist(path: Path) -> str:
+    """One line of a ``FAILED`` file (a failed sweep job's): a config error's problems, else the exception (the last
+    line)."""
+    lines = path.read_text().strip().splitlines()
+    problems = [line.strip()[2:] for line in lines if line.startswith("  - ")]
+    return "; ".join(problems) if problems else (lines[-1] if lines else "?")
 LOG_FORMAT = "[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"
 
 

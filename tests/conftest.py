@@ -33,8 +33,8 @@ def group_node(group: str, choice: str):
 def fine_tuning_algos() -> list[str]:
     """The algos that fine-tune the pre-trained planner with a loss (``recipe: finetune`` and a ``loss`` node):
     every ``conf/algo`` choice but the evaluated-as-is (il), the reference (idm) and FREA's own recipe."""
-    return [a for a in group_choices("algo")
-            if group_node("algo", a).get("recipe") == "finetune" and "loss" in group_node("algo", a)]
+    nodes = {a: group_node("algo", a) for a in group_choices("algo")}
+    return [a for a, node in nodes.items() if node.get("recipe") == "finetune" and "loss" in node]
 
 
 def scenarios() -> list[str]:

@@ -6,7 +6,7 @@ config check reads them at once (:mod:`forsim.checks`)."""
 
 from __future__ import annotations
 
-from forsim.checks import MISSING, Rules, lookup
+from forsim.checks import MISSING, Rules, is_whole, lookup
 
 FEASIBILITY_MODES = ("adv", "rs", "none")  # algo.feasibility_mode (forsim.frea.switch says what each does)
 BUDGET_COUNTS = ("iterations", "steps_per_iteration", "feasibility.steps", "feasibility.updates")
@@ -59,14 +59,10 @@ def budget_problems(budget, key: str = "budget.frea") -> list[str]:
         r.whole(f"torch.{name}", nullable=True, optional=True)
     worlds, steps = lookup(budget, "torch.worlds"), lookup(budget, "torch.steps_per_iteration")
     steps = lookup(budget, "steps_per_iteration") if steps is None or steps is MISSING else steps
-    if _count(worlds) and _count(steps) and steps % worlds:
+    if is_whole(worlds) and is_whole(steps) and steps % worlds:
         r.add(f"{key}.torch.steps_per_iteration={steps} is not a multiple of {key}.torch.worlds={worlds}: on "
               "world=torch the worlds collect the same number each")
     return r.problems
-
-
-def _count(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
 
 
 def frea_problems(cfg) -> list[str]:

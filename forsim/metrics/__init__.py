@@ -1,6 +1,6 @@
 """Evaluation metrics of the paper's Tables I-III over a per-tick evaluation log.
 
-``compute_metrics(log, cfg.metrics)`` takes the log ``forsim.evaluate`` writes (``eval_log.csv.gz``:
+``compute_metrics(log, cfg.metrics)`` takes the log ``forsim.evaluate`` writes (``eval_log.parquet``:
 10 Hz, one row per agent present in the Scene per frame) and returns one float per metric of
 ``REGISTRY``, in its order (``metric_keys()``: Table I's order, then BR); ``episode_metrics`` the same
 per evaluation episode, with the ratio metrics' per-episode parts. Every threshold is in

@@ -1,6 +1,6 @@
 """One run's evaluation log and the intermediates the metrics share (``MetricContext``).
 
-The log is the one ``forsim.evaluate`` writes (``eval_log.csv.gz``): 10 Hz, one row per agent present
+The log is the one ``forsim.evaluate`` writes (``eval_log.parquet``): 10 Hz, one row per agent present
 in the Scene per frame, columns ``episode, seed, tick, time, agent_id, role, cbv_slot, x, y, yaw,
 speed, length, width, acc, steer, on_road, crashed, reward``. A *CBV tick* is a row whose role is
 ``cbv``; a vehicle may be a CBV for part of an episode only, so everything is per tick.

@@ -27,7 +27,8 @@ from .context import MetricContext, Undefined, log, warn_undefined
 
 def load_metrics_config(*overrides: str) -> dict:
     """The composed ``cfg.metrics`` of the default run (plus ``overrides``) as a plain dict."""
-    from forsim.config import compose, to_plain
+    from forsim.config import compose
+    from forsim.plain import to_plain
 
     return to_plain(compose(list(overrides)).metrics)
 

@@ -42,17 +42,17 @@ from typing import Any
 
 import pandas as pd
 
-from forsim.config import run_config
+from forsim.config import IGNORED_KEYS, run_config
 from forsim.metrics import episode_columns, metric_keys, metrics_csv_columns
 from forsim.rows import IDENTITY, LATER_IDENTITY, run_identity
-from forsim.rundir import IGNORED_KEYS
+from forsim.rundir import failed_gist
 
 log = logging.getLogger(__name__)
 
 NOT_RUN = "no metrics.csv (failed or not run)"
 # The top-level config keys that do not change a run's results: the seed (the tables pool seeds), the
 # experiment preset's name (a label: forsim.rows defines a row by what ran), and those a run folder ignores
-# when it compares configs (forsim.rundir.IGNORED_KEYS: caches, threads, processes), and Hydra's own.
+# when it compares configs (forsim.config.IGNORED_KEYS: caches, threads, processes), and Hydra's own.
 NOT_RESULTS = ("seed", "experiment", "hydra", *IGNORED_KEYS)
 ABSENT = "(absent)"  # a config key a run's config lacks
 
@@ -163,15 +163,13 @@ def read_config_identity(folder: Path) -> tuple[dict[str, Any] | None, str]:
 
 
 def failure_gist(folder: Path) -> str | None:
-    """The one-line gist of the ``FAILED`` file ``forsim.run`` writes for a failed sweep job (``forsim.run._gist``:
-    a config error's problems, else the exception), None where the folder has none."""
+    """The one-line gist of the ``FAILED`` file ``forsim.run`` writes for a failed sweep job
+    (``forsim.rundir.failed_gist``: a config error's problems, else the exception), None where the folder has none."""
     path = folder / "FAILED"
     if not path.exists():
         return None
-    from forsim.run import _gist  # here: forsim.run imports Hydra's app machinery
-
     try:
-        return _gist(path)
+        return failed_gist(path)
     except (OSError, UnicodeDecodeError) as err:
         return f"unreadable FAILED ({type(err).__name__}: {err})"
 
