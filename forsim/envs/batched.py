@@ -137,7 +137,8 @@ class BatchedTrafficEnv(EnvBase):
                  pid: PIDController | None = None, cbv_control: str = "policy",
                  control_limits: tuple[float, float] = (3.0, 0.3), cbv_routes: bool = False,
                  mix: Mapping | None = None, scenarios: Mapping | None = None, device: str | torch.device = "cpu",
-                 dtype: torch.dtype = torch.float32):
+                 dtype: torch.dtype = torch.float32, world: TorchWorld | None = None):
+        self._args = {k: v for k, v in locals().items() if k not in ("self", "__class__", "batch", "world")}
         check(env_problems(dict(dt=dt, decision_period=decision_period, duration=duration, n_cbv=n_cbv,
                                 cbv_radius=cbv_radius, cbv_release_radius=cbv_release_radius, scene=scene)))
         super().__init__(batch_size=torch.Size([batch]), device=device)
@@ -152,7 +153,9 @@ class BatchedTrafficEnv(EnvBase):
                    "duration": duration, "highway": to_plain(highway or {}), "scene": to_plain(scene)}
         self.E, self.n_cbv, self.horizon, self.dt = int(batch), int(n_cbv), int(horizon), float(dt)
         self.reward_model = reward
-        self.world = TorchWorld(env_cfg, batch=self.E, device=device, dtype=dtype)
+        if world is not None and world.E != self.E:
+            raise ValueError(f"world of {world.E} worlds for batch={self.E}")
+        self.world = world or TorchWorld(env_cfg, batch=self.E, device=device, dtype=dtype)
         self.frames = self.world.frames_per_decision
         self.selector = BatchedCBVSelector(self.E, self.n_cbv, float(cbv_radius), float(cbv_release_radius),
                                            device=device)
@@ -160,8 +163,22 @@ class BatchedTrafficEnv(EnvBase):
         self._ctrl = self.pid.init_state((self.E, self.n_cbv), dtype=dtype, device=device)
         self._next_seed = int(seed)
         self._last: TensorDictBase | None = None
-        self.world.reset(list(range(self.E)))
+        if world is None:
+            self.world.reset(list(range(self.E)))
         self._make_specs(self.world.scene(self.selector.slots))
+
+    def clone(self, index: Sequence[int] | torch.Tensor) -> BatchedTrafficEnv:
+        """A new env of ``len(index)`` worlds, world ``i`` a copy of world ``index[i]`` (repeats allowed) as it is
+        now: the world's state (:meth:`TorchWorld.clone`), the CBV slots, their PID windows and the last
+        observation. Stepped with the same actions, a copy follows its original bit for bit (tested); episodes the
+        copy starts take the seeds after this env's next one."""
+        index = torch.as_tensor(index, dtype=torch.int64, device=self.device).reshape(-1)
+        new = BatchedTrafficEnv(**self._args, batch=len(index), world=self.world.clone(index))
+        new.selector.slots = self.selector.slots[index]
+        new._ctrl = self._ctrl[index]
+        new._last = None if self._last is None else self._last[index]
+        new._next_seed = self._next_seed
+        return new
 
     # --- specs ---------------------------------------------------------------------------------------
 

@@ -34,6 +34,7 @@ the lane crop), so a policy sees the same Scene from either world (tested on imp
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 import types
@@ -301,6 +302,16 @@ class HumanDrivers:
         for field in (self.wander, self.acts, self.first, self.commands):
             field[envs] = 0
 
+    # Per-world state, world dim first: what :meth:`clone` indexes.
+    STATE = ("wander", "keep", "scale", "first", "delay", "acts", "commands", "noise")
+
+    def clone(self, index: torch.Tensor) -> HumanDrivers:
+        """The drivers of worlds ``index [E']`` (int64, repeats allowed), as a new object with copied state."""
+        new = copy.copy(self)
+        for name in self.STATE:
+            setattr(new, name, getattr(self, name)[index])
+        return new
+
     def wander_step(self, acting: torch.Tensor) -> torch.Tensor:
         """Advance the acting vehicles' wander one act (``HumanDriver.lateral_wander``); returns it ``[E, N]`` [m]."""
         noise = self.noise.gather(2, self.acts.clamp(max=self.frames - 1)[..., None])[..., 0]
@@ -442,6 +453,37 @@ class TorchWorld:
         self._hist[:, envs] = 0.0
         self._hist_valid[:, envs] = False
         self._record(envs)
+
+    # Per-world state, world dim first (the history ring buffers' world dim is their second): what
+    # :meth:`clone` indexes. The rest of the object (config, sizes) is shared by every world.
+    STATE = ("traffic", "road", "frame", "seeds", "overridden")
+    HISTORY = ("_hist", "_hist_valid")
+
+    def clone(self, index: Sequence[int] | torch.Tensor) -> TorchWorld:
+        """A new ``TorchWorld`` of ``len(index)`` worlds, world ``i`` a copy of world ``index[i]`` of this one
+        (repeats allowed): its traffic, road, frame counter, seed, overrides, history and drivers, copied by
+        indexing the state tensors (Stage B of :mod:`forsim.fidelity`: counterfactual futures from one real
+        state). Stepped with the same controls, a copy follows its original bit for bit (tested)."""
+        index = torch.as_tensor(index, dtype=torch.int64, device=self.device).reshape(-1)
+        if len(index) and (int(index.min()) < 0 or int(index.max()) >= self.E):
+            raise IndexError(f"clone: world indices must lie in [0, {self.E}), got {index.tolist()[:8]}...")
+        new = copy.copy(self)
+        new.E = len(index)
+        for name in self.STATE:
+            setattr(new, name, getattr(self, name)[index])
+        for name in self.HISTORY:
+            setattr(new, name, getattr(self, name)[:, index])
+        new.drivers = None if self.drivers is None else self.drivers.clone(index)
+        return new
+
+    def vehicle_rows(self, vehicles: torch.Tensor, frames: int) -> torch.Tensor:
+        """``[E, frames, F]``: the ``AgentFeature`` rows of vehicle slot ``vehicles [E]`` of each world at its newest
+        ``frames`` frames (oldest first), from the history ring buffer (``frames <= scene.history``)."""
+        if not 1 <= frames <= self.history:
+            raise ValueError(f"vehicle_rows: frames={frames} must lie in [1, {self.history}] (the history kept)")
+        e = torch.arange(self.E, device=self.device)
+        slots = (self.frame[:, None] - frames + 1 + torch.arange(frames, device=self.device)) % self.history
+        return self._hist[slots, e[:, None], vehicles[:, None]]
 
     @property
     def time(self) -> torch.Tensor:
