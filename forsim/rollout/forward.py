@@ -46,11 +46,12 @@ The steps (``ForwardSimulator`` methods of the same names):
    reference for the whole horizon: neither calls the planner.
 5. ``_collide``: the centre's oriented box against every other agent present (N pairs, not N^2).
    After the loop:
-6. ``_lane_terms``: the closest lane (with heading, highway-env's ``get_closest_lane_index``) of every
-   centre frame gives off-road (``Vehicle.on_road`` semantics), the lane offsets and the speed limit.
-7. ``_score``: ``RewardModel.step_reward`` per frame (speed, acceleration and yaw acceleration from the
+6. ``centre_lane_terms``: the closest lane (with heading, highway-env's ``get_closest_lane_index``) of
+   every centre frame gives off-road (``Vehicle.on_road`` semantics), the lane offsets and the speed limit.
+7. ``_score``: ``score_centre`` (6 and 7, a module function: :mod:`forsim.fidelity` scores real futures with
+   it too) gives ``RewardModel.step_reward`` per frame (speed, acceleration and yaw acceleration from the
    centre's states, the real frame before t=0 included, so the first frame's yaw acceleration is
-   known), the discounted return that stops at the first collision, and group-relative advantages
+   known) and the discounted return that stops at the first collision; then group-relative advantages
    over each state's valid candidates.
 
 Output TensorDict ``[*S, G]`` (frames 1..T, i.e. after each of the T steps):
@@ -504,41 +505,21 @@ class ForwardSimulator:
         state.collision[..., f] = hit.any(-1)
         state.crashed |= state.collision[..., f]
 
-    def _lane_terms(self, scene: Scene, states: torch.Tensor):
-        """6. Closest lane (with heading) of every centre frame ``states [B, G, T, F]``: lateral offset
-        ``d`` [m], heading offset ``theta`` [rad], the lane's speed limit [m/s] and off-road
-        (``Vehicle.on_road``), each ``[B, G, T]`` (``forsim.scene.lane_terms`` on the scene's valid lanes,
-        in chunks of ``lane_chunk`` elements)."""
-        B = states.shape[0]
-        xy = states[..., :2].reshape(B, -1, 2)
-        yaw = states[..., AF.YAW].reshape(B, -1)
-        terms = lane_terms(**valid_lanes_first(scene), xy=xy, yaw=yaw, max_elements=self.lane_chunk)
-        return tuple(x.reshape(states.shape[:3]) for x in terms)
-
     def _score(self, branches: Branches, state: RolloutState) -> TensorDict:
         """7. Reward per frame, returns and advantages of the finished branches; the output TensorDict
         ``[B, G]`` (module docstring)."""
-        scene, c, dt = branches.scene, branches.center, self.dt
+        scene, c = branches.scene, branches.center
         B, G, N, _, F = state.frames.shape
-        H, T = scene.agents.shape[-2], self.frames
+        H = scene.agents.shape[-2]
         # Centre frames -1 .. T (the real frame before t=0 gives frame 1 its yaw acceleration).
         lo = max(H - 2, 0)
-        track = state.frames[:, :, :, lo:].gather(2, c.view(B, 1, 1, 1, 1).expand(B, G, 1, H + T - lo, F)).squeeze(2)
-        if H < 2:
-            track = torch.cat([track[:, :, :1], track], dim=2)
-        speed, acc, yaw_acc = (x[..., 1:] for x in kinematics_from_states(track, dt))
-        before = (scene.agent_valid[torch.arange(B, device=c.device), c, lo] if H >= 2
-                  else torch.zeros(B, dtype=torch.bool, device=c.device))
-        yaw_acc[..., 0] = torch.where(before[:, None], yaw_acc[..., 0], 0.0)
-        center_states = track[:, :, -T:]  # [B, G, T, F] frames 1..T
-        d, theta, v_max, offroad = self._lane_terms(scene, center_states)
-        reward = self.reward.step_reward(speed, acc, yaw_acc, d, theta, v_max, state.collision, offroad)
-        returns = self.reward.returns(reward, state.collision)
+        track = state.frames[:, :, :, lo:].gather(2, c.view(B, 1, 1, 1, 1).expand(B, G, 1, H + self.frames - lo, F))
+        scored = score_centre(self.reward, scene, c, track.squeeze(2), state.collision, self.dt, self.lane_chunk)
         return TensorDict(
-            center_states=center_states, agents=state.frames[:, :, :, H:],
-            agent_valid=branches.others_valid.expand(B, G, N), collision=state.collision, offroad=offroad,
-            chosen=state.chosen, fallback=state.fallback, reward=reward, returns=returns,
-            advantages=group_advantage(returns, branches.valid), valid=branches.valid, batch_size=[B, G],
+            center_states=scored.pop("center_states"), agents=state.frames[:, :, :, H:],
+            agent_valid=branches.others_valid.expand(B, G, N), collision=state.collision, chosen=state.chosen,
+            fallback=state.fallback, **scored, advantages=group_advantage(scored["returns"], branches.valid),
+            valid=branches.valid, batch_size=[B, G],
         )
 
     # --- pieces ---------------------------------------------------------------------------------------
@@ -578,6 +559,48 @@ class ForwardSimulator:
             log.info("forward simulation %s+%s of %d x %d branches: %d planner calls, %d predictor calls, "
                      "%d of %d agent-steps fell back to constant action", self.center.name, self.others.name,
                      B, G, self.stats["planner_calls"], self.stats["predictor_calls"], n_fallback, n_all)
+
+
+def centre_lane_terms(scene: Scene, states: torch.Tensor, lane_chunk: int = LANE_CHUNK):
+    """6. Closest lane (with heading) of every centre frame ``states [B, G, T, F]`` of ``scene [B]``: lateral offset
+    ``d`` [m], heading offset ``theta`` [rad], the lane's speed limit [m/s] and off-road (``Vehicle.on_road``),
+    each ``[B, G, T]`` (``forsim.scene.lane_terms`` on the scene's valid lanes, in chunks of ``lane_chunk``
+    elements)."""
+    B = states.shape[0]
+    xy = states[..., :2].reshape(B, -1, 2)
+    yaw = states[..., AF.YAW].reshape(B, -1)
+    terms = lane_terms(**valid_lanes_first(scene), xy=xy, yaw=yaw, max_elements=lane_chunk)
+    return tuple(x.reshape(states.shape[:3]) for x in terms)
+
+
+def score_centre(reward: RewardModel, scene: Scene, center: torch.Tensor, track: torch.Tensor,
+                 collision: torch.Tensor, dt: float, lane_chunk: int = LANE_CHUNK) -> dict[str, torch.Tensor]:
+    """6-7. The forward simulation's scoring of centre tracks: what a virtual branch earns, and what a real
+    future earns under the same scorer (:mod:`forsim.fidelity` compares the two).
+
+    Args:
+        reward: the ``RewardModel``; scene: ``Scene [B]`` the real states (straight lanes: its lanes give the
+            lane terms of every frame); center: ``[B]`` int64 the centre's row.
+        track: ``[B, G, K, F]`` the centre's frames ending with frames 1..T: with ``K = T + 2`` it starts at the
+            real frame before t=0 (frame -1, then 0), which gives frame 1 its yaw acceleration where the scene
+            has it; with ``K = T + 1`` (a one-frame history) frame 1's yaw acceleration is 0.
+        collision: ``[B, G, T]`` bool per frame; dt: the frame [s].
+    Returns:
+        ``center_states [B, G, T, F]`` (frames 1..T), ``offroad``, ``reward [B, G, T]``, ``returns [B, G]`` (the
+        discounted return that stops at the first collision).
+    """
+    B, T = track.shape[0], collision.shape[-1]
+    if track.shape[2] == T + 1:
+        track = torch.cat([track[:, :, :1], track], dim=2)
+    speed, acc, yaw_acc = (x[..., 1:] for x in kinematics_from_states(track, dt))
+    H = scene.agents.shape[-2]
+    before = (scene.agent_valid[torch.arange(B, device=center.device), center, H - 2] if H >= 2
+              else torch.zeros(B, dtype=torch.bool, device=center.device))
+    yaw_acc[..., 0] = torch.where(before[:, None], yaw_acc[..., 0], 0.0)
+    center_states = track[:, :, -T:]
+    d, theta, v_max, offroad = centre_lane_terms(scene, center_states, lane_chunk)
+    step = reward.step_reward(speed, acc, yaw_acc, d, theta, v_max, collision, offroad)
+    return dict(center_states=center_states, offroad=offroad, reward=step, returns=reward.returns(step, collision))
 
 
 def per_branch_rollout(sim: ForwardSimulator, scene: Scene, center: torch.Tensor, candidates: torch.Tensor,
