@@ -55,6 +55,8 @@ from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds
 from forsim.device import run_device
 from forsim.envs.batched import make_closed_loop_env
 from forsim.envs.highway import GROUP
+from forsim.fidelity import stage_a_scalars
+from forsim.fidelity.real import real_collisions, real_futures
 from forsim.models.planner import Planner
 from forsim.models.predictor import Predictor, predictor_loss
 from forsim.policy import TrafficPolicy, scene_of
@@ -63,12 +65,13 @@ from forsim.pretrain import batch as pretrain_batch
 from forsim.probe import ProbeSet
 from forsim.recipes import algo_problems
 from forsim.rollout.hook import ForwardSimulationHook
-from forsim.scene import Scene
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT = "finetune.pt"
 CHECKPOINT_VERSION = 1
+# The rows' keys that only the fidelity curve reads (forsim.fidelity), kept out of the replay buffer.
+FIDELITY_KEYS = ("real_collision", "real_known", "virtual_center_states", "virtual_collision")
 # Episode seeds of collection start after the driving logs' ones (same "train" range), one block of
 # this many per iteration so that every iteration starts from a seed of its own.
 SEEDS_PER_ITERATION = 1000
@@ -116,37 +119,6 @@ def truncate_scalars(run_dir: Path, iteration: int) -> None:
             rows = [r for r in csv.reader(f) if r and int(float(r[0])) <= iteration]
         with path.open("w", newline="") as f:
             csv.writer(f, lineterminator="\n").writerows(rows)
-
-
-# --- real futures (predictor targets) ------------------------------------------------------------
-
-
-def real_futures(scenes: Scene, episode: torch.Tensor, frames: int, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The logged future of every agent of every collected step, from the later steps' histories.
-
-    ``scenes [S]`` consecutive observations (``frames`` new history frames per step), ``episode [S]``
-    their episode index. Returns ``future [S, N, horizon, F]`` (frames t + dt ... t + horizon dt of agent
-    n of step t, matched by vehicle id in the same episode) and ``future_valid [S, N, horizon]``.
-    """
-    S, N, H, F = scenes.agents.shape
-    future = scenes.agents.new_zeros(S, N, horizon, F)
-    valid = scenes.agent_valid.new_zeros(S, N, horizon)
-    ids = torch.where(scenes.agent_valid[..., -1], scenes.agent_id, -2)
-    steps = torch.arange(S, device=episode.device)
-    for j in range(1, math.ceil(horizon / frames) + 1):
-        src = steps + j
-        ok_step = src < S
-        src = src.clamp(max=S - 1)
-        same = ok_step & (episode[src] == episode)
-        match = (ids[:, :, None] == scenes.agent_id[src][:, None, :]) & (ids[:, :, None] >= 0) & same[:, None, None]
-        found = match.any(-1)  # [S, N]
-        where = match.float().argmax(-1)  # [S, N] agent row at step t + j
-        new = scenes.agents[src][steps[:, None], where][:, :, H - frames:]  # [S, N, frames, F]
-        new_valid = scenes.agent_valid[src][steps[:, None], where][:, :, H - frames:] & found[..., None]
-        lo, hi = (j - 1) * frames, min(j * frames, horizon)
-        future[:, :, lo:hi] = new[:, :, : hi - lo]
-        valid[:, :, lo:hi] = new_valid[:, :, : hi - lo]
-    return future * valid[..., None], valid
 
 
 def closed_loop_scalars(batch: TensorDict, reward_name: str) -> dict[str, float]:
@@ -254,7 +226,14 @@ class FineTuner(Checkpointed):
         last = torch.zeros(T, n, dtype=torch.bool, device=device)
         last[-1] = True
         next_embedding = torch.cat([a["embedding"][1:], self.policy.plan(batch["next"][-1])["embedding"][None]])
+        done = batch["next", "done"].reshape(T)
+        episode = torch.cat([done.new_zeros(1, dtype=torch.long), done[:-1].long().cumsum(0)])
+        horizon = int(self.cfg.model.horizon)
+        # what the real world did within each row's horizon: the fidelity curve's real side (forsim.fidelity)
+        real_collision, real_known = real_collisions(a["vehicle_id"], nxt["collision"].reshape(T, n), episode,
+                                                     self.env.frames, horizon)
         td = TensorDict(
+            real_collision=real_collision, real_known=real_known,
             query=a["query"], valid=a["cand_valid"], action=a["action_index"], old_logits=a["logits"],
             action_log_prob=a["action_log_prob"], embedding=a["embedding"], mask=a["mask"],
             candidates=a["candidates"], ref_index=a["ref_index"], agent_index=a["agent_index"],
@@ -282,9 +261,7 @@ class FineTuner(Checkpointed):
         if Need.RETURNS in self.needs:
             self.loss.compute_returns(td)
         rows = td[td["mask"]]
-        done = batch["next", "done"].reshape(T)
-        episode = torch.cat([done.new_zeros(1, dtype=torch.long), done[:-1].long().cumsum(0)])
-        future, future_valid = real_futures(scene, episode, self.env.frames, int(self.cfg.model.horizon))
+        future, future_valid = real_futures(scene, episode, self.env.frames, horizon)
         steps = TensorDict(scene=scene, future=future, future_valid=future_valid, batch_size=[T])
         return rows, steps
 
@@ -292,7 +269,7 @@ class FineTuner(Checkpointed):
         bs = int(self.cfg.algo.batch_size)
         rb = ReplayBuffer(storage=LazyTensorStorage(len(rows), device=rows["query"].device),
                           sampler=SamplerWithoutReplacement(), batch_size=bs)
-        rb.extend(rows.exclude("candidates"))
+        rb.extend(rows.exclude("candidates", *FIDELITY_KEYS))
         sums: dict[str, float] = {}
         count = 0
         for _ in range(int(self.cfg.algo.epochs)):
@@ -312,6 +289,16 @@ class FineTuner(Checkpointed):
                     sums[k] = sums.get(k, 0.0) + v
                 count += 1
         return {**{k: v / max(count, 1) for k, v in sums.items()}, "optimizer_steps": count}
+
+    def fidelity(self, rows: TensorDict, steps: TensorDict) -> dict[str, float]:
+        """The fidelity curve's scalars (:func:`forsim.fidelity.stage_a_scalars`) of the rows whose horizon the
+        window saw: their executed candidates' virtual rollouts (written by the hook) against the real futures.
+        A window shorter than the horizon sees few (only those that collided): NaN where a measure has none."""
+        known = rows[rows["real_known"]]
+        index = (known["step"], known["agent_index"])
+        return stage_a_scalars({"center_states": known["virtual_center_states"],
+                                "collision": known["virtual_collision"]}, known["real_collision"],
+                               steps["future"][index], steps["future_valid"][index], self.dt)
 
     def predictor_step(self, steps: TensorDict, mb: TensorDict) -> dict[str, float]:
         """One composite-loss step of the predictor on the mini-batch's (step, CBV) pairs."""
@@ -370,6 +357,7 @@ class FineTuner(Checkpointed):
                 scalars["return_mean"] = float(r[valid].mean())
                 spread = torch.where(valid, r, torch.nan)
                 scalars["return_group_std"] = float(np.nanmean(np.nanstd(spread.cpu().numpy(), axis=-1)))
+                scalars.update(self.fidelity(rows, steps))
             for key, value in scalars.items():
                 self.logger.log_scalar(key, value, step=it + 1)
             metrics = scalars

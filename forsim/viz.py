@@ -145,6 +145,9 @@ CURVE_GROUPS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
                                   ("entropy", "nats"), ("grad_norm", ""))),
     ("closed-loop outcomes", (("closed_loop/reward_*", "reward / step"), ("closed_loop/collisions", "count"),
                               ("closed_loop/offroad", "steps"), ("closed_loop/episodes", "count"))),
+    ("the virtual world's fidelity", (("fidelity/recall", "fraction"), ("fidelity/precision", "fraction"),
+                                       ("fidelity/cbv_ade", "m"), ("fidelity/real_collisions", "count"),
+                                       ("fidelity/rows", "rows"))),
     ("the predictor", (("predictor/*", "loss"),)),
     ("data and time", (("rows", "rows"), ("optimizer_steps", "steps"), ("time/steps_per_s", "steps / s"),
                        ("time/*", "s"))),
@@ -172,7 +175,7 @@ def curve_groups(names: Sequence[str]) -> list[tuple[str, list[tuple[str, str]]]
 def plot_training_curves(run_dir: str | Path, path: str | Path | None = None, ncols: int = 5) -> Path:
     """The run's fine-tuning scalars against iteration -> ``<run>/training_curves.png``: one block of
     panels per group of :data:`CURVE_GROUPS` (the objective; how far the policy moved; closed-loop
-    outcomes; the predictor; data and time), each panel titled with its unit."""
+    outcomes; the virtual world's fidelity; the predictor; data and time), each panel titled with its unit."""
     run_dir = Path(run_dir)
     root = run_dir / "finetune" / "scalars"
     files = {f.relative_to(root).with_suffix("").as_posix(): f for f in scalar_files(run_dir)}

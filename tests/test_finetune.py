@@ -45,6 +45,13 @@ def test_every_algo_completes_tiny_with_finite_losses_and_scalars(algo, cache_di
             assert torch.equal(p, p0), name
     if algo in ("rift", "grpo"):
         assert (scalars / "return_group_std.csv").exists()
+        # the fidelity curve: Stage A of every iteration's rows, from the forward simulation that ran
+        # (tiny's windows of 4 steps see no 4 s horizon but a collision's: the measures may be NaN here)
+        for name in ("fidelity/rows", "fidelity/real_collisions", "fidelity/cbv_ade", "fidelity/recall",
+                     "fidelity/precision"):
+            values = pd.read_csv(scalars / f"{name}.csv", header=None)[1]
+            assert len(values) == cfg.budget.finetune.iterations, name
+            assert name not in ("fidelity/rows", "fidelity/real_collisions") or values.map(math.isfinite).all()
 
 
 def _weights(out):

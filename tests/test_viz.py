@@ -42,17 +42,18 @@ def test_metric_bars_and_training_curves(tmp_path):
 
 def test_training_curves_are_grouped_by_what_they_tell():
     names = ["loss_objective", "probe/kl_to_il", "closed_loop/collisions", "predictor/loss", "time/collect_s",
-             "clip_fraction", "mystery", "loss_critic", "probe/greedy_changed"]
+             "clip_fraction", "mystery", "loss_critic", "probe/greedy_changed", "fidelity/cbv_ade", "fidelity/recall"]
     groups = dict(curve_groups(names))
     assert groups["objective"] == [("loss_critic", "loss"), ("loss_objective", "loss")]  # by pattern, then name
     assert groups["how far the policy moved"] == [("probe/kl_to_il", "nats"), ("probe/greedy_changed", "fraction"),
                                                   ("clip_fraction", "fraction")]
     assert groups["closed-loop outcomes"] == [("closed_loop/collisions", "count")]
+    assert groups["the virtual world's fidelity"] == [("fidelity/recall", "fraction"), ("fidelity/cbv_ade", "m")]
     assert groups["the predictor"] == [("predictor/loss", "loss")]
     assert groups["data and time"] == [("time/collect_s", "s")]
     assert groups["other"] == [("mystery", "")]
-    assert list(groups) == ["objective", "how far the policy moved", "closed-loop outcomes", "the predictor",
-                            "data and time", "other"]
+    assert list(groups) == ["objective", "how far the policy moved", "closed-loop outcomes",
+                            "the virtual world's fidelity", "the predictor", "data and time", "other"]
 
 
 def test_end_spread():

@@ -11,10 +11,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from forsim.bench import env, evallog, forward, parity, planner, world
+from forsim.bench import env, evallog, fidelity, forward, parity, planner, world
 
 # name -> benchmark module
-COMMANDS = {"planner": planner, "env": env, "forward": forward, "world": world, "parity": parity, "evallog": evallog}
+COMMANDS = {"planner": planner, "env": env, "forward": forward, "world": world, "parity": parity, "evallog": evallog,
+            "fidelity": fidelity}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -11,7 +11,7 @@ slots), usable as a collector's ``postproc``; ``rows`` does the same for already
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from forsim.envs.highway import GROUP
@@ -35,21 +35,35 @@ class ForwardSimulationHook(TensorDictModuleBase):
     def simulate(self, scene: Scene, center: torch.Tensor, candidates: torch.Tensor,
                  valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns and group advantages ``[b, G]`` of ``b`` (state, CBV) pairs, in chunks of states."""
-        if not center.shape[0]:  # nothing collected (no CBV in the window)
-            empty = torch.zeros(valid.shape, dtype=torch.float32, device=valid.device)
-            return empty, empty.clone()
-        returns, advantages = [], []
+        out = self.simulate_rows(scene, center, candidates, valid)
+        return out["returns"], out["group_advantage"]
+
+    def simulate_rows(self, scene: Scene, center: torch.Tensor, candidates: torch.Tensor, valid: torch.Tensor,
+                      executed: torch.Tensor | None = None) -> TensorDict:
+        """``returns``, ``group_advantage [b, G]`` of ``b`` (state, CBV) pairs, in chunks of states; with the executed
+        candidates ``executed [b]``, also their virtual rollouts: ``virtual_center_states [b, T, F]`` and
+        ``virtual_collision [b, T]`` (the fidelity curve's virtual side, :func:`forsim.fidelity.stage_a_scalars`)."""
+        parts = []
         for i in range(0, center.shape[0], self.chunk):
             sl = slice(i, i + self.chunk)
             out = self.simulator(scene[sl], center[sl], candidates[sl], valid[sl])
-            returns.append(out["returns"]), advantages.append(out["advantages"])
-        return torch.cat(returns), torch.cat(advantages)
+            part = TensorDict(returns=out["returns"], group_advantage=out["advantages"], batch_size=out.shape[:1])
+            if executed is not None:
+                k = torch.arange(out.shape[0], device=executed.device)
+                part["virtual_center_states"] = out["center_states"][k, executed[sl]]
+                part["virtual_collision"] = out["collision"][k, executed[sl]]
+            parts.append(part)
+        if not parts:  # nothing collected (no CBV in the window)
+            empty = torch.zeros(valid.shape, dtype=torch.float32, device=valid.device)
+            return TensorDict(returns=empty, group_advantage=empty.clone(), batch_size=valid.shape[:1])
+        return torch.cat(parts)
 
     def rows(self, rows: TensorDictBase, scenes: Scene) -> TensorDictBase:
-        """Flat rows ``[b]`` (``agent_index``, ``candidates``, ``valid``) with their scenes ``[b]``."""
-        r, a = self.simulate(scenes, rows["agent_index"], rows["candidates"], rows["valid"])
-        rows.set("returns", r)
-        rows.set("group_advantage", a)
+        """Flat rows ``[b]`` (``agent_index``, ``candidates``, ``valid``, the executed ``action``) with their scenes
+        ``[b]``: writes ``returns``, ``group_advantage`` and the executed candidates' virtual rollouts
+        (:meth:`simulate_rows`)."""
+        rows.update(self.simulate_rows(scenes, rows["agent_index"], rows["candidates"], rows["valid"],
+                                       rows.get("action", None)))
         return rows
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
