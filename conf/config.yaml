@@ -8,6 +8,7 @@ defaults:
   - algo: rift
   - rollout: aligned
   - others: stepwise
+  - collision: rift        # the virtual collision check: RIFT's inflated boxes of the other agents (contact: bare boxes)
   - reward: dense
   - budget: small
   - demos: human          # whose driving logs pre-train the policy (human: another domain; matched: the world's)

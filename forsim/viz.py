@@ -225,15 +225,18 @@ def _group_cfg(cfg, group: str, name: str):
 
 
 def make_simulator(cfg, planner, predictor, center_name: str, others_name: str):
-    """A ``ForwardSimulator`` for one paradigm pair, the rest (reward, model, dt, horizon) from ``cfg``."""
+    """A ``ForwardSimulator`` for one paradigm pair, the rest (reward, collision check, model, dt, horizon) from
+    ``cfg``."""
     from hydra.utils import instantiate
 
     from forsim.rollout.forward import ForwardSimulator
 
     dt = float(cfg.env.dt)
+    collision = instantiate(cfg.collision) if cfg.get("collision") is not None else None
     return ForwardSimulator(instantiate(_group_cfg(cfg, "rollout", center_name)),
                             instantiate(_group_cfg(cfg, "others", others_name)), planner, predictor,
-                            instantiate(cfg.reward), cfg.model, dt=dt, horizon_s=int(cfg.model.horizon) * dt)
+                            instantiate(cfg.reward), cfg.model, dt=dt, horizon_s=int(cfg.model.horizon) * dt,
+                            collision=collision)
 
 
 def end_spread(center_states: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

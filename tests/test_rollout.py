@@ -339,6 +339,32 @@ def test_constant_action_equals_the_bicycle_under_held_control(cfg):
     assert (out["fallback"] == 0).all()
 
 
+def test_rifts_constant_action_holds_throttle_or_a_full_brake(cfg):
+    """RIFT's constant action in highway-env's terms: an IDM acceleration a holds 0.563 x clip(a / 3, 0, 1), a
+    full brake (a <= -5) holds -4.95 m/s^2, a partial brake holds nothing (constant speed); the steering is held."""
+    agents = [(-80.0, 4.0, 0.0, 20.0, 1.5, 0.0), (0.0, 0.0, 0.0, 20.0, 0.0, 0.0),
+              (60.0, 8.0, 0.0, 25.0, -2.0, 0.0), (120.0, 8.0, 0.0, 25.0, -6.0, 0.0), (200.0, 4.0, 0.0, 20.0, 4.0, 0.0)]
+    scene = torch.stack([road_scene(agents)])
+    cand = straight_candidates(0.0, 0.0, [20.0], [0.0])[None]
+    one = torch.ones(1, 1, dtype=torch.bool)
+    index = torch.zeros(1, 1, dtype=torch.long)
+    out = make_sim(cfg, PerfectTracking(), ConstantAction(held="rift")).rollout(scene, torch.ones(1, dtype=torch.long),
+                                                                                cand, index, one)
+    held = {0: 0.5633837 * 0.5, 2: 0.0, 3: -4.952399, 4: 0.5633837}  # a = 1.5, -2, -6, 4 (throttle clipped at 1)
+    k = torch.arange(1, T + 1, dtype=torch.float32)
+    for n, acc in held.items():
+        v0, x0 = agents[n][3], agents[n][0]
+        speed = (v0 + acc * k * DT).clamp(min=0.0)  # frame k after k steps of explicit Euler
+        x = x0 + DT * torch.cumsum(torch.cat([torch.tensor([v0]), speed[:-1]]), 0)
+        torch.testing.assert_close(out["agents"][0, 0, n, :, AF.SPEED], speed, atol=1e-4, rtol=0)
+        torch.testing.assert_close(out["agents"][0, 0, n, :, AF.X], x, atol=1e-3, rtol=0)
+    today = make_sim(cfg, PerfectTracking(), ConstantAction(held="acceleration")).rollout(
+        scene, torch.ones(1, dtype=torch.long), cand, index, one)
+    torch.testing.assert_close(today["agents"][0, 0, 2, :, AF.SPEED], 25.0 - 2.0 * k * DT, atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="others.held='sometimes'"):
+        ConstantAction(held="sometimes")
+
+
 def _prediction(cfg, predictor, scene, center):
     """The predictor at ``scene`` (world frame, per scene agent) and which agents it covers."""
     with torch.inference_mode():

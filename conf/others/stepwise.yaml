@@ -2,3 +2,4 @@
 # followed until the next one.
 name: stepwise
 _target_: forsim.rollout.others.StepwisePrediction
+held: rift              # what constant action holds (RIFT: near constant velocity; acceleration: the current one): forsim.rollout.others

@@ -25,8 +25,10 @@ from forsim.config import compose
 
 HELP = "fidelity of every virtual world: the executed candidate vs the real future (A), candidates vs real Q^pi (B)"
 
-TABLE_A = ("cbv_ade", "cbv_fde", "others_ade", "others_cv_ade", "recall", "precision", "recall_0_1s",
+TABLE_A = ("cbv_ade", "cbv_fde", "recall", "precision", "recall_0_1s",
            "recall_1_2s", "recall_2_4s", "return_mae")
+TABLE_OTHERS = ("others_ade_1s", "others_ade_2s", "others_ade", "others_cv_ade_1s", "others_cv_ade_2s",
+                "others_cv_ade")
 TABLE_B = ("rho", "rho_real_aligned", "rho_real_tracking", "recall", "precision", "sign_agreement")
 HEADLINE = (("B", "rho"), ("B", "sign_agreement"), ("B", "recall"), ("B", "precision"), ("A", "cbv_ade"),
             ("A", "recall"), ("A", "precision"), ("A", "others_ade"))
@@ -73,7 +75,7 @@ def _cell(value: float, low: float, high: float, digits: int = 2) -> str:
     return f"{value:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
-def print_table(summary, stage: str, measures) -> None:
+def print_table(summary, stage: str, measures, title: str = "") -> None:
     import pandas as pd
 
     rows = summary[summary.stage == stage]
@@ -85,7 +87,8 @@ def print_table(summary, stage: str, measures) -> None:
         table[_label(pair)] = {m: _cell(*by.loc[m, ["value", "low", "high"]]) for m in measures if m in by.index}
     frame = pd.DataFrame.from_dict(table, orient="index")
     units = int(rows.units.iloc[0])
-    print(f"\nStage {stage} ({units} {'(state, CBV) rows' if stage == 'A' else 'states'}; 95 % bootstrap intervals):")
+    print(f"\nStage {stage}{title} ({units} {'(state, CBV) rows' if stage == 'A' else 'states'}; "
+          "95 % bootstrap intervals):")
     print(frame.to_string())
 
 
@@ -185,6 +188,7 @@ def run(args: argparse.Namespace) -> None:
     print(f"played {info['episodes']} episodes x {info['steps']} steps in {info['play_s']:.0f} s "
           f"({info['world']}): {info['rows']} Stage A rows, {info['states']} Stage B states")
     print_table(result.summary, "A", TABLE_A)
+    print_table(result.summary, "A", TABLE_OTHERS, ", the other agents' ADE [m] over the first 1, 2 and 4 s")
     print_table(result.summary, "B", TABLE_B)
     diffs = differences(result, pairs)
     if len(diffs):

@@ -30,6 +30,7 @@ from forsim.tables.stats import CONFIDENCE, RANDOM_STATE, Estimate
 
 N_RESAMPLES = 2000
 TIME_BINS = ((0.0, 1.0), (1.0, 2.0), (2.0, 4.0))  # [s] time to the real collision (lo, hi]
+OTHERS_AHEAD = (1.0, 2.0)  # [s] the other agents' ADE also over the first seconds only (the whole horizon: others_ade)
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,9 @@ STAGE_A: tuple[Measure, ...] = (
     Measure("cbv_fde", "cbv_fde", "has_future", "m", "the CBV's FDE at the horizon"),
     Measure("others_ade", "others_err", "others_n", "m", "the other agents' ADE (agent-frames with a real future)"),
     Measure("others_cv_ade", "others_cv_err", "others_n", "m", "the same agents' ADE under constant velocity"),
+    *(Measure(f"others{cv}_ade_{t:g}s", f"others{cv}_err_{t:g}s", f"others_n_{t:g}s", "m",
+              f"the other agents' ADE over the first {t:g} s{' under constant velocity' if cv else ''}")
+      for t in OTHERS_AHEAD for cv in ("", "_cv")),
     Measure("recall", "hit", "real", "", "real collisions within the horizon that the virtual rollout also has"),
     Measure("precision", "hit", "virtual", "", "virtual collisions that really happened within the horizon"),
     *(Measure(f"recall_{_bin(lo, hi)}", f"hit_{_bin(lo, hi)}", f"real_{_bin(lo, hi)}", "",
@@ -135,7 +139,15 @@ def stage_a_parts(virtual: dict[str, torch.Tensor], real: dict[str, torch.Tensor
     mask = fvalid & others[..., None]  # [R, N, T]
     agents_err = torch.linalg.vector_norm(virtual["agents"][..., :2] - future[..., :2], dim=-1)
     cv_err = torch.linalg.vector_norm(constant_velocity(real["current"], T, dt) - future[..., :2], dim=-1)
+    t = dt * torch.arange(1, T + 1)
+    ahead = {}
+    for seconds in OTHERS_AHEAD:
+        early = mask & (t <= seconds + 1e-9)
+        ahead.update({f"others_err_{seconds:g}s": (agents_err * early).sum((-1, -2)).double().numpy(),
+                      f"others_cv_err_{seconds:g}s": (cv_err * early).sum((-1, -2)).double().numpy(),
+                      f"others_n_{seconds:g}s": early.sum((-1, -2)).double().numpy()})
     out = {
+        **ahead,
         "has_future": has_future.double().numpy(),
         "cbv_ade": torch.where(has_future, err.mean(-1), 0.0).double().numpy(),
         "cbv_fde": torch.where(has_future, err[:, -1], 0.0).double().numpy(),

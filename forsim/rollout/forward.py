@@ -44,7 +44,8 @@ The steps (``ForwardSimulator`` methods of the same names):
    being the frames since that plan was made, the PID windows kept across re-plans, as RIFT does);
    ``perfect_tracking`` puts the centre on the reference's points, ``trajectory_tracking`` tracks the
    reference for the whole horizon: neither calls the planner.
-5. ``_collide``: the centre's oriented box against every other agent present (N pairs, not N^2).
+5. ``_collide``: the centre's oriented box against every other agent present (N pairs, not N^2), theirs
+   inflated as RIFT inflates them under ``collision=rift`` (``collide.py``), bare under ``collision=contact``.
    After the loop:
 6. ``centre_lane_terms``: the closest lane (with heading, highway-env's ``get_closest_lane_index``) of
    every centre frame gives off-road (``Vehicle.on_road`` semantics), the lane offsets and the speed limit.
@@ -85,6 +86,7 @@ from torch import nn
 from forsim.features import featurize, to_world
 from forsim.reward import RewardModel, group_advantage, kinematics_from_states
 from forsim.rollout.center import CenterParadigm
+from forsim.rollout.collide import CONTACT, BoxInflation
 from forsim.rollout.others import OthersParadigm, follow_points, held_action_step
 from forsim.scene import MAP_FIELDS, Scene, lane_terms, straight_lanes, valid_lanes_first
 from forsim.scene import AgentFeature as AF
@@ -252,12 +254,14 @@ class ForwardSimulator:
         dt: virtual frame [s]; horizon_s: rollout length [s] (T = horizon_s / dt frames).
         controller: the centre's PID (default ``PIDController()``, RIFT's gains).
         lane_chunk: elements per chunk of the off-road / lane projection.
+        collision: how the other agents' boxes grow in the collision check (``cfg.collision``,
+            ``forsim.rollout.collide.BoxInflation``; default bare boxes, ``collide.CONTACT``).
     """
 
     def __init__(self, center: CenterParadigm, others: OthersParadigm, planner: nn.Module | None,
                  predictor: nn.Module | None, reward: RewardModel, cfg_model, dt: float = 0.1,
                  horizon_s: float = 4.0, controller: PIDController | None = None,
-                 lane_chunk: int = LANE_CHUNK) -> None:
+                 lane_chunk: int = LANE_CHUNK, collision: BoxInflation | None = None) -> None:
         self.center, self.others = center, others
         self.planner, self.predictor, self.reward = planner, predictor, reward
         self.cfg_model, self.dt = cfg_model, float(dt)
@@ -273,19 +277,21 @@ class ForwardSimulator:
             raise ValueError(f"others={others.name} needs a predictor")
         self.controller = controller or PIDController()
         self.lane_chunk = int(lane_chunk)
+        self.collision = collision or CONTACT
         self.stats: dict[str, float] = {}
 
     @classmethod
     def from_cfg(cls, cfg, planner: nn.Module | None, predictor: nn.Module | None,
                  horizon_s: float | None = None) -> ForwardSimulator:
-        """From the composed config: ``cfg.rollout``, ``cfg.others``, ``cfg.reward`` instantiated,
+        """From the composed config: ``cfg.rollout``, ``cfg.others``, ``cfg.reward``, ``cfg.collision`` instantiated,
         ``cfg.model``, ``cfg.env.dt``; the horizon defaults to the planner's (``model.horizon`` frames)."""
         from hydra.utils import instantiate
 
         dt = float(cfg.env.dt)
         horizon_s = cfg.model.horizon * dt if horizon_s is None else horizon_s
+        collision = instantiate(cfg.collision) if cfg.get("collision") is not None else None
         return cls(instantiate(cfg.rollout), instantiate(cfg.others), planner, predictor,
-                   instantiate(cfg.reward), cfg.model, dt=dt, horizon_s=horizon_s)
+                   instantiate(cfg.reward), cfg.model, dt=dt, horizon_s=horizon_s, collision=collision)
 
     @property
     def n_replans(self) -> int:
@@ -397,7 +403,7 @@ class ForwardSimulator:
             controller=self.controller.init_state((B, G), dtype=frames.dtype, device=dev),
             crashed=torch.zeros(B, G, dtype=torch.bool, device=dev),
             collision=torch.zeros(B, G, self.frames, dtype=torch.bool, device=dev),
-            held_acc=scene.current[..., AF.ACC].unsqueeze(1),
+            held_acc=self.others.held_acceleration(scene.current[..., AF.ACC]).unsqueeze(1),
             held_steer=scene.current[..., AF.STEER].unsqueeze(1),
             fallback=torch.zeros(B, G, self.n_replans, dtype=torch.long, device=dev),
             prediction_start=torch.zeros(B, G, dtype=torch.long, device=dev),
@@ -501,7 +507,9 @@ class ForwardSimulator:
         """5. Collisions at frame ``f + 1`` (``next_frame [B, G, N, F]``): the centre's oriented box against
         every other agent present; a collided centre is crashed from then on."""
         boxes = boxes_from_agents(next_frame)  # [B, G, N, 5]
-        hit = boxes_intersect(boxes.gather(2, branches.center_row[..., :5]), boxes) & branches.others_valid
+        center = boxes.gather(2, branches.center_row[..., :5])  # the centre's own box stays bare
+        others = self.collision(boxes, next_frame[..., AF.SPEED], f, self.frames)
+        hit = boxes_intersect(center, others) & branches.others_valid
         state.collision[..., f] = hit.any(-1)
         state.crashed |= state.collision[..., f]
 

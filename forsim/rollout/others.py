@@ -12,6 +12,19 @@ Agents the predictor does not cover (beyond its K nearest neighbours of the cent
 whose prediction has run out (a horizon longer than the predictor's), move by constant action, holding
 the control of their last frame; ``forward.py`` counts and logs them.
 
+What "constant action" holds is the paradigm's ``held`` (``others.held``, :data:`HELD_CONTROLS`):
+
+- ``rift`` (the default): RIFT's constant action in highway-env's terms (:func:`rift_held_acceleration`). RIFT
+  holds CARLA's (steer, throttle, brake) through PDM-Lite's bicycle, where a throttle t gives ``+0.563 t``
+  m/s^2 and only a full brake (``brake`` cast to an integer) gives ``-4.95`` m/s^2: close to constant velocity.
+  Here the IDM acceleration ``a`` is the command: throttle ``a / COMFORT_ACC_MAX`` clipped to [0, 1], a full
+  brake where ``a <= COMFORT_ACC_MIN`` (IDM's comfortable deceleration, -5 m/s^2); the steering is held.
+- ``acceleration``: each agent's current acceleration and steering held as they are (forsim's first reading of
+  "constant action").
+
+The other agents' ADE of each choice, at 1, 2 and 4 s: ``python -m forsim.bench fidelity others.held=...``
+(docs/reference.md).
+
 A new paradigm is one subclass of ``OthersParadigm`` declaring ``uses_predictor`` and ``repredicts``, plus
 ``conf/others/<name>.yaml`` with its ``_target_`` and ``name``.
 
@@ -30,9 +43,14 @@ import abc
 
 import torch
 
+from forsim.rollout.checks import HELD_CONTROLS
 from forsim.scene import AgentFeature as AF
 from forsim.scene import wrap_to_pi
 from forsim.sim import HALF_LENGTH, MAX_STEERING_ANGLE, step_agents
+from forsim.sim.traffic import COMFORT_ACC_MAX, COMFORT_ACC_MIN
+
+RIFT_THROTTLE_ACC = 0.5633837  # [m/s^2] PDM-Lite's throttle_acceleration, per unit throttle (docs/reference.md)
+RIFT_BRAKE_ACC = -4.952399  # [m/s^2] PDM-Lite's brake_acceleration, a full brake
 
 
 class OthersParadigm(abc.ABC):
@@ -56,8 +74,14 @@ class OthersParadigm(abc.ABC):
     @abc.abstractmethod
     def repredicts(self) -> bool: ...
 
-    def __init__(self, name: str | None = None) -> None:
-        self.name = name or type(self).__name__
+    def __init__(self, name: str | None = None, held: str = "acceleration") -> None:
+        if held not in HELD_CONTROLS:
+            raise ValueError(f"others.held={held!r}: one of {', '.join(HELD_CONTROLS)}")
+        self.name, self.held = name or type(self).__name__, held
+
+    def held_acceleration(self, acc: torch.Tensor) -> torch.Tensor:
+        """The acceleration [m/s^2] held under constant action by agents whose current one is ``acc [...]``."""
+        return rift_held_acceleration(acc) if self.held == "rift" else acc
 
     def __init_subclass__(cls, **kwargs) -> None:
         super().__init_subclass__(**kwargs)
@@ -65,7 +89,7 @@ class OthersParadigm(abc.ABC):
             raise TypeError(f"{cls.__name__} re-predicts: it must use the predictor")
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}()"
+        return f"{type(self).__name__}(held={self.held!r})"
 
 
 class ConstantAction(OthersParadigm):
@@ -78,6 +102,14 @@ class SinglePrediction(OthersParadigm):
 
 class StepwisePrediction(OthersParadigm):
     uses_predictor, repredicts = True, True
+
+
+def rift_held_acceleration(acc: torch.Tensor) -> torch.Tensor:
+    """RIFT's held (throttle, brake) for agents whose IDM acceleration is ``acc [...]`` [m/s^2] (module docstring):
+    ``RIFT_BRAKE_ACC`` where ``acc <= COMFORT_ACC_MIN`` (a full brake), else ``RIFT_THROTTLE_ACC`` times the
+    throttle ``clip(acc / COMFORT_ACC_MAX, 0, 1)``."""
+    throttle = (acc / COMFORT_ACC_MAX).clamp(0.0, 1.0)
+    return torch.where(acc <= COMFORT_ACC_MIN, torch.full_like(acc, RIFT_BRAKE_ACC), RIFT_THROTTLE_ACC * throttle)
 
 
 def held_action_step(agents: torch.Tensor, acc: torch.Tensor, steer: torch.Tensor, dt: float) -> torch.Tensor:
