@@ -5,10 +5,14 @@ the sparse one is its infraction penalty (:class:`DenseRewardModel`, :class:`Spa
 config's ``_target_`` picks one). Both serve the virtual rollouts (forward simulation) and
 the executed real transitions (``TrafficEnv``'s per-slot reward), so there is one implementation.
 
-Lateral offset d and heading offset theta are measured to the closest lane (highway-env's
-``get_closest_lane_index`` semantics): RIFT takes the closest point over all of the CBV's
-reference lines, which on highway-env's roads is the closest lane. The velocity term's upper bound
-is that lane's speed limit (CARLA's RIFT used a fixed 20 m/s; highway-env roads are faster).
+Lateral offset d and heading offset theta: in the forward simulation, as RIFT computes them
+(``reward.lane_terms: reference``, the default), each candidate's own planned points against its own reference
+line (RIFT's ``traj_evaluator.py`` ``get_ref_line_info``: the candidate of reference line r against line r only;
+:func:`forsim.rollout.forward.reference_lane_offsets`), so a lane change is scored against the lane it heads to;
+or (``lane_terms: closest``) the rollout's states against their closest lane (highway-env's
+``get_closest_lane_index``), which makes a lane change cheaper. The executed real transitions have no candidate:
+their d and theta are always to the closest lane. The velocity term's upper bound is the closest lane's speed
+limit (CARLA's RIFT used a fixed 20 m/s; highway-env roads are faster).
 """
 
 from __future__ import annotations
@@ -130,16 +134,19 @@ class RewardModel(abc.ABC):
 
     ``step_reward`` gives the per-frame reward ``[..., T]`` and ``returns`` the discounted return
     that stops after the first collision. ``name`` is the config's (``reward.name``: it labels the closed-loop
-    scalars), the class's name where it is built directly. A subclass declares ``weight_names`` (the keys of its
-    weights, checked by :func:`forsim.reward_checks.reward_problems`) and ``terms``.
+    scalars), the class's name where it is built directly; ``lane_terms`` (:data:`forsim.reward_checks.LANE_TERMS`)
+    what the forward simulation measures d and theta against (module docstring). A subclass declares
+    ``weight_names`` (the keys of its weights, checked by :func:`forsim.reward_checks.reward_problems`) and
+    ``terms``.
     """
 
     weight_names: tuple[str, ...] = ()
 
-    def __init__(self, name: str | None = None, gamma: float = 0.98, **weights: float) -> None:
-        check(reward_problems({"gamma": gamma, **weights}, weights=self.weight_names,
+    def __init__(self, name: str | None = None, gamma: float = 0.98, lane_terms: str = "reference",
+                 **weights: float) -> None:
+        check(reward_problems({"gamma": gamma, "lane_terms": lane_terms, **weights}, weights=self.weight_names,
                               model=f"{type(self).__name__} (reward={name})" if name else type(self).__name__))
-        self.name, self.gamma = name or type(self).__name__, float(gamma)
+        self.name, self.gamma, self.lane_terms = name or type(self).__name__, float(gamma), lane_terms
 
     @abc.abstractmethod
     def terms(self, speed, acc, yaw_acc, d, theta, v_max, collision, offroad) -> dict[str, torch.Tensor]:
@@ -157,8 +164,9 @@ class DenseRewardModel(RewardModel):
 
     weight_names = tuple(f.name for f in dataclasses.fields(DenseWeights))
 
-    def __init__(self, name: str | None = None, gamma: float = 0.98, **weights: float) -> None:
-        super().__init__(name, gamma, **weights)
+    def __init__(self, name: str | None = None, gamma: float = 0.98, lane_terms: str = "reference",
+                 **weights: float) -> None:
+        super().__init__(name, gamma, lane_terms, **weights)
         self.weights = DenseWeights(**weights)
 
     def terms(self, speed, acc, yaw_acc, d, theta, v_max, collision, offroad) -> dict[str, torch.Tensor]:
@@ -171,8 +179,9 @@ class SparseRewardModel(RewardModel):
 
     weight_names = ("collision", "offroad")
 
-    def __init__(self, name: str | None = None, gamma: float = 0.98, **weights: float) -> None:
-        super().__init__(name, gamma, **weights)
+    def __init__(self, name: str | None = None, gamma: float = 0.98, lane_terms: str = "reference",
+                 **weights: float) -> None:
+        super().__init__(name, gamma, lane_terms, **weights)
         self.weights = {"collision": weights.get("collision", -15.0), "offroad": weights.get("offroad", -15.0)}
 
     def terms(self, speed, acc, yaw_acc, d, theta, v_max, collision, offroad) -> dict[str, torch.Tensor]:

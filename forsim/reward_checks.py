@@ -1,16 +1,19 @@
 """The rules of a reward config (``conf/reward/*.yaml``, the run's ``reward`` and an algo's ``step_reward``): a
-discount in (0, 1] and numeric weights, each a weight of the model its ``_target_`` builds. The reward models'
-constructors check them (:class:`forsim.reward.RewardModel`); apart from them, which import torch, so that the
-config check reads them at once (:mod:`forsim.checks`)."""
+discount in (0, 1], ``lane_terms`` one of :data:`LANE_TERMS` and numeric weights, each a weight of the model its
+``_target_`` builds. The reward models' constructors check them (:class:`forsim.reward.RewardModel`); apart from
+them, which import torch, so that the config check reads them at once (:mod:`forsim.checks`)."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
-from forsim.checks import Rules
+from forsim.checks import MISSING, Rules
 from forsim.plain import to_plain
 
-CONFIG_KEYS = ("_target_", "name", "gamma")  # a reward config's keys that are not weights
+CONFIG_KEYS = ("_target_", "name", "gamma", "lane_terms")  # a reward config's keys that are not weights
+# What the forward simulation's d and theta are measured against (forsim.reward): RIFT's, each candidate's own
+# points against its own reference line; or the rollout's states against their closest lane.
+LANE_TERMS = ("reference", "closest")
 
 
 def reward_problems(reward, key: str = "reward", weights: Sequence[str] | None = None,
@@ -19,6 +22,8 @@ def reward_problems(reward, key: str = "reward", weights: Sequence[str] | None =
     every other key a number and, given the names of the model's ``weights``, one of them."""
     r = Rules(reward, key)
     r.fraction("gamma", closed=True)
+    if r.get("lane_terms", optional=True) is not MISSING:
+        r.one_of("lane_terms", LANE_TERMS)
     given = [k for k in (to_plain(reward) if isinstance(reward, Mapping) else {}) if k not in CONFIG_KEYS]
     for name in given:
         if weights is not None and name not in weights:

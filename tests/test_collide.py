@@ -8,11 +8,11 @@ import torch
 
 from forsim.checks import ConfigError
 from forsim.config import compose, validate
+from forsim.reward import DenseRewardModel
 from forsim.rollout.center import PerfectTracking
 from forsim.rollout.collide import CONTACT, BoxInflation
 from forsim.rollout.forward import ForwardSimulator
 from forsim.rollout.others import ConstantAction
-from forsim.reward import DenseRewardModel
 
 from .test_rollout import DT, T, road_scene, straight_candidates
 
@@ -64,13 +64,17 @@ def test_the_factors_are_rifts_formula():
     assert CONTACT.bare and torch.equal(CONTACT(boxes, torch.tensor([20.0]), 0, 40), boxes)
 
 
-def test_the_default_is_rifts_and_a_bad_factor_is_a_config_error():
+def test_the_defaults_are_rifts_and_a_bad_value_is_a_config_error():
     cfg = compose([])
     assert cfg.collision.name == "rift"
     assert _sim(None).collision == CONTACT  # built directly, the simulator checks contact
     with pytest.raises(ConfigError) as err:
-        validate(compose(["collision.ratio=0", "collision.width_growth=-1"]))
-    assert "collision.ratio=0 must be > 0" in str(err.value)
-    assert "collision.width_growth=-1 must be >= 0" in str(err.value)
+        validate(compose(["collision.ratio=0", "collision.width_growth=-1", "others.held=sometimes",
+                          "reward.lane_terms=nearest"]))
+    for problem in ("collision.ratio=0 must be > 0", "collision.width_growth=-1 must be >= 0",
+                    "others.held='sometimes': one of rift, acceleration",
+                    "reward.lane_terms='nearest': one of reference, closest"):
+        assert problem in str(err.value)
+    assert cfg.others.held == "rift" and cfg.reward.lane_terms == "reference"  # RIFT's, the defaults
     with pytest.raises(ValueError, match="collision.ratio=0"):
         BoxInflation(ratio=0.0)

@@ -251,7 +251,7 @@ def test_the_real_q_of_the_executed_candidate_is_what_the_real_world_then_did():
     real Q^pi equals the realised return of the original's own future, scored the same way."""
     from forsim.envs.batched import make_batched_env
     from forsim.envs.highway import GROUP
-    from forsim.fidelity.real import counterfactuals, realised_returns
+    from forsim.fidelity.real import candidate_lane_offsets, counterfactuals, realised_returns
     from forsim.models.planner import Planner
     from forsim.policy import TrafficPolicy, scene_of
     from forsim.reward import DenseRewardModel
@@ -266,7 +266,7 @@ def test_the_real_q_of_the_executed_candidate_is_what_the_real_world_then_did():
     world, slot = held[:1, 0], held[:1, 1]
     reward, horizon = DenseRewardModel(), int(cfg.model.horizon)
     with torch.inference_mode():
-        real = counterfactuals(env, td, world, slot, policy, Aligned(), reward, horizon)
+        real = counterfactuals(env, td, world, slot, policy, Aligned(), reward, horizon, cfg.model)
         vehicle = td[GROUP, "vehicle_id"][world, slot]
         tracks, collision = [], torch.zeros(1, horizon, dtype=torch.bool)
         state = td
@@ -276,9 +276,11 @@ def test_the_real_q_of_the_executed_candidate_is_what_the_real_world_then_did():
             collision[:, (k + 1) * env.frames - 1] = out["next", GROUP, "collision"][world, slot, 0]
             state = policy(step_mdp(out))
         scene = scene_of(td)[world]
-        done = realised_returns(reward, scene, td[GROUP, "agent_index"][world, slot], torch.cat(tracks, 1), collision,
-                                env.dt)
-    executed = td[GROUP, "action_index"][world, slot]
+        center, executed = td[GROUP, "agent_index"][world, slot], td[GROUP, "action_index"][world, slot]
+        offsets = candidate_lane_offsets(reward, scene, center,
+                                         td[GROUP, "candidates"][world, slot, executed][:, None, :horizon],
+                                         executed[:, None], cfg.model)
+        done = realised_returns(reward, scene, center, torch.cat(tracks, 1), collision, env.dt, offsets)
     assert real["returns"].shape == real["returns_aligned"].shape == (1, real["valid"].shape[1])
     torch.testing.assert_close(real["returns"][0, executed], done, rtol=0, atol=0)
 

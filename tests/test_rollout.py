@@ -586,3 +586,26 @@ def test_from_cfg_builds_every_paradigm_pair(cfg):
     with pytest.raises(ValueError, match="replan_period"):
         make_sim(cfg, Aligned(replan_period=0.33), ConstantAction(), planner=nn.Identity())
     assert math.isclose(Aligned().replan_period, 0.5)
+
+
+def test_rifts_lane_terms_score_a_lane_change_against_its_own_reference_line(cfg):
+    """reward.lane_terms=reference (RIFT's get_ref_line_info): a candidate of reference line r is measured against
+    line r, whatever lane is closest; the centre on the middle lane (y = 4) has lines (4, 0, 8) for r = 0, 1, 2."""
+    from forsim.rollout.forward import reference_lane_offsets
+
+    agents = [(-80.0, 0.0, 0.0, 20.0, 0.0, 0.0), (0.0, 4.0, 0.0, 20.0, 0.0, 0.0)]
+    scene = torch.stack([road_scene(agents)])
+    center = torch.ones(1, dtype=torch.long)
+    features = featurize(straight_lanes(scene), center, cfg.model)
+    n_lon = int(cfg.model.n_lon)
+    change = straight_candidates(0.0, 4.0, [20.0], [8.0])  # [1, T, 6]: from y = 4 to the lane at y = 8
+    candidates = torch.cat([change, change])[None]  # [1, 2, T, 6]
+    index = torch.tensor([[2 * n_lon, 1 * n_lon]])  # the first of line 2 (y = 8), the second of line 1 (y = 0)
+    d, theta = reference_lane_offsets(features, candidates, index, n_lon)
+    y, yaw = change[0, :, 1], torch.atan2(change[0, :, 3], change[0, :, 2])
+    # highway-env's sign: d > 0 left of the lane's direction (+x), i.e. at larger y
+    torch.testing.assert_close(d[0, 0], y - 8.0, atol=1e-4, rtol=0)
+    torch.testing.assert_close(d[0, 1], y - 0.0, atol=1e-4, rtol=0)
+    torch.testing.assert_close(theta[0, 0], yaw, atol=1e-5, rtol=0)
+    # the closest lane (lane_terms=closest) would charge the first point 0.38 m (from y = 4), the change 3.6 m
+    assert float(y[0] - 4.0) < 0.5 and float(d[0, 0, 0].abs()) > 3.5

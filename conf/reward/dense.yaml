@@ -2,6 +2,7 @@
 name: dense
 _target_: forsim.reward.DenseRewardModel
 gamma: 0.98
+lane_terms: reference    # d, theta in the forward simulation: each candidate against its own reference line (RIFT); closest: the rollout against its closest lane
 collision: -20.0          # plus -|v|
 offroad: -5.0
 comfort: -0.8             # x (1[|a| > comfort_acc] + 1[|yaw_acc| > comfort_yaw_acc])

@@ -44,7 +44,15 @@ from forsim.fidelity.measures import (
     stage_b_parts,
     summary,
 )
-from forsim.fidelity.real import REAL_MODES, Window, counterfactuals, play, realised_returns, stage_a_rows
+from forsim.fidelity.real import (
+    REAL_MODES,
+    Window,
+    candidate_lane_offsets,
+    counterfactuals,
+    play,
+    realised_returns,
+    stage_a_rows,
+)
 from forsim.scene import Scene
 
 log = logging.getLogger(__name__)
@@ -87,7 +95,7 @@ class _StageB:
         from forsim.envs.highway import GROUP
         from forsim.policy import scene_of
 
-        self.real.append(counterfactuals(env, td, worlds, slots, policy, aligned, reward, horizon))
+        self.real.append(counterfactuals(env, td, worlds, slots, policy, aligned, reward, horizon, policy.cfg_model))
         self.scene.append(scene_of(td)[worlds])
         self.center.append(td[GROUP, "agent_index"][worlds, slots])
         self.candidates.append(td[GROUP, "candidates"][worlds, slots])
@@ -151,10 +159,13 @@ def measure(cfg, planner, predictor, pairs: Mapping[str, tuple[str, str]], episo
     scene = Scene.from_tensordict(rows["scene"])
     R = len(rows)
     r = torch.arange(R)
+    executed = rows["executed"][:, None]
+    offsets = candidate_lane_offsets(reward, scene, rows["center"], rows["candidates"][r, rows["executed"]][:, None],
+                                     executed, cfg.model)
     real_a = dict(future=rows["future"], future_valid=rows["future_valid"], collision=rows["collision"],
                   center=rows["center"], current=scene.current, present=scene.current_valid,
                   returns=realised_returns(reward, scene, rows["center"], rows["future"][r, rows["center"]],
-                                           rows["collision"], dt))
+                                           rows["collision"], dt, offsets))
     b_inputs = stage_b.stacked() if stage_b.real else None
     parts: dict[str, dict[str, pd.DataFrame]] = {"A": {}, "B": {}}
     for label, (center_name, others_name) in pairs.items():

@@ -33,9 +33,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import step_mdp
 
 from forsim.envs.highway import GROUP
+from forsim.features import featurize
 from forsim.policy import scene_of
 from forsim.rollout.center import CenterParadigm
-from forsim.rollout.forward import score_centre
+from forsim.rollout.forward import reference_lane_offsets, score_centre
 from forsim.scene import Scene, straight_lanes
 
 REAL_MODES = ("greedy", "aligned", "tracking")  # Stage B's real references (module docstring)
@@ -184,12 +185,26 @@ def centre_track(scene: Scene, center: torch.Tensor, future: torch.Tensor) -> to
     return torch.cat([past, future.to(past.dtype)], 1)
 
 
+def candidate_lane_offsets(reward, scene: Scene, center: torch.Tensor, candidates: torch.Tensor,
+                           index: torch.Tensor, cfg_model) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``reward.lane_terms: reference``: the lane terms of ``candidates [B, G', T, 6]`` (their indices ``index
+    [B, G']`` in the group) against their own reference lines at ``scene [B]`` (as the forward simulation scores
+    them, :func:`forsim.rollout.forward.reference_lane_offsets`): a real future executing a candidate is scored
+    with that candidate's, as its virtual rollout is. None under ``closest``."""
+    if reward.lane_terms != "reference":
+        return None
+    features = featurize(straight_lanes(scene), center, cfg_model)
+    return reference_lane_offsets(features, candidates, index, int(cfg_model.n_lon))
+
+
 def realised_returns(reward, scene: Scene, center: torch.Tensor, future: torch.Tensor, collision: torch.Tensor,
-                     dt: float) -> torch.Tensor:
+                     dt: float, lane_offsets: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
     """``[R]``: the return the real future of each row's centre earns under the forward simulation's scorer
-    (``future [R, T, F]`` its frames 1..T, ``collision [R, T]``; ``scene [R]`` gives the lanes)."""
+    (``future [R, T, F]`` its frames 1..T, ``collision [R, T]``; ``scene [R]`` gives the lanes; ``lane_offsets``
+    ``[R, 1, T]`` the executed candidate's, :func:`candidate_lane_offsets`)."""
     track = centre_track(scene, center, future)
-    return score_centre(reward, straight_lanes(scene), center, track[:, None], collision[:, None], dt)["returns"][:, 0]
+    return score_centre(reward, straight_lanes(scene), center, track[:, None], collision[:, None], dt,
+                        lane_offsets=lane_offsets)["returns"][:, 0]
 
 
 # --- playing ------------------------------------------------------------------------------------------------
@@ -242,7 +257,7 @@ def shifted(plan: torch.Tensor, frames: int) -> torch.Tensor:
 
 
 def counterfactuals(env, td: TensorDictBase, worlds: torch.Tensor, slots: torch.Tensor, policy,
-                    aligned: CenterParadigm, reward, horizon: int) -> dict[str, torch.Tensor]:
+                    aligned: CenterParadigm, reward, horizon: int, cfg_model) -> dict[str, torch.Tensor]:
     """Stage B's real references for the CBVs in ``slots [P]`` of ``worlds [P]`` of a ``BatchedTrafficEnv`` at the
     state ``td`` (its observation with the greedy policy's outputs, before stepping).
 
@@ -292,7 +307,11 @@ def counterfactuals(env, td: TensorDictBase, worlds: torch.Tensor, slots: torch.
     past = centre_track(scene, center, future.new_zeros(P, 0, future.shape[-1]))  # [P, 2, F]
     track = torch.cat([past[:, None].expand(P, M * G, *past.shape[1:]), future], 2)
     collision = collision.reshape(P, M * G, horizon)
-    returns = score_centre(reward, straight_lanes(scene), center, track, collision, dt)["returns"].reshape(P, M, G)
+    offsets = candidate_lane_offsets(reward, scene, center, cand[..., :horizon, :],
+                                     torch.arange(G).expand(P, G), cfg_model)
+    offsets = None if offsets is None else tuple(x.repeat(1, M, 1) for x in offsets)  # copy (mode, g): g's
+    returns = score_centre(reward, straight_lanes(scene), center, track, collision, dt,
+                           lane_offsets=offsets)["returns"].reshape(P, M, G)
     out = {"returns" if m == "greedy" else f"returns_{m}": returns[:, i] for i, m in enumerate(REAL_MODES)}
     out.update(collision=collision.reshape(P, M, G, horizon)[:, REAL_MODES.index("greedy")],
                valid=a["cand_valid"][worlds, slots].bool())

@@ -88,7 +88,15 @@ from forsim.reward import RewardModel, group_advantage, kinematics_from_states
 from forsim.rollout.center import CenterParadigm
 from forsim.rollout.collide import CONTACT, BoxInflation
 from forsim.rollout.others import OthersParadigm, follow_points, held_action_step
-from forsim.scene import MAP_FIELDS, Scene, lane_terms, straight_lanes, valid_lanes_first
+from forsim.scene import (
+    MAP_FIELDS,
+    Scene,
+    lane_terms,
+    project_to_polyline,
+    straight_lanes,
+    valid_lanes_first,
+    wrap_to_pi,
+)
 from forsim.scene import AgentFeature as AF
 from forsim.sim import PIDController, PIDState, boxes_from_agents, boxes_intersect, step_agents
 
@@ -350,7 +358,11 @@ class ForwardSimulator:
                           featurize_s=0.0, planner_s=0.0, predictor_s=0.0)
         with _frozen(self.planner, self.predictor):
             branches = self._branches(scene, center, references, reference_index, valid)
-            state = self._initial_state(branches)
+            features = None
+            if self.others.uses_predictor or self.reward.lane_terms == "reference":
+                with self._timed("featurize_s"):
+                    features = featurize(branches.scene, branches.center, self.cfg_model)
+            state = self._initial_state(branches, features)
             history = scene.agents.shape[-2]
             for f in range(self.frames):
                 if f % self.period == 0:
@@ -360,7 +372,7 @@ class ForwardSimulator:
                 next_frame = self._step_center(branches, state, f, frame, next_frame)
                 state.frames[:, :, :, history + f] = next_frame
                 self._collide(branches, state, f, next_frame)
-            out = self._score(branches, state)
+            out = self._score(branches, state, features)
         self._log_stats(branches, state, t_start)
         return out
 
@@ -384,9 +396,10 @@ class ForwardSimulator:
 
     # --- the steps ------------------------------------------------------------------------------------
 
-    def _initial_state(self, branches: Branches) -> RolloutState:
+    def _initial_state(self, branches: Branches, features: TensorDict | None) -> RolloutState:
         """0. Frame 0: every branch on its reference, the agents' current controls held, and the t=0
-        prediction, made once per state (``[B, 1]``) if the other-agent paradigm predicts."""
+        prediction, made once per state (``[B, 1]``) from the states' ``features [B]`` if the other-agent
+        paradigm predicts."""
         scene, references = branches.scene, branches.references
         B, G, Tc = references.shape[:3]
         N, H, F = scene.agents.shape[-3:]
@@ -410,8 +423,6 @@ class ForwardSimulator:
             batch_size=[B],
         )
         if self.others.uses_predictor:
-            with self._timed("featurize_s"):
-                features = featurize(scene, branches.center, self.cfg_model)
             state.prediction = self._predict(features, N).unsqueeze(1)
         return state
 
@@ -513,16 +524,22 @@ class ForwardSimulator:
         state.collision[..., f] = hit.any(-1)
         state.crashed |= state.collision[..., f]
 
-    def _score(self, branches: Branches, state: RolloutState) -> TensorDict:
+    def _score(self, branches: Branches, state: RolloutState, features: TensorDict | None) -> TensorDict:
         """7. Reward per frame, returns and advantages of the finished branches; the output TensorDict
-        ``[B, G]`` (module docstring)."""
+        ``[B, G]`` (module docstring). Under ``reward.lane_terms: reference`` d and theta are each candidate's
+        against its own reference line (:func:`reference_lane_offsets`, from the t=0 ``features``)."""
         scene, c = branches.scene, branches.center
         B, G, N, _, F = state.frames.shape
         H = scene.agents.shape[-2]
         # Centre frames -1 .. T (the real frame before t=0 gives frame 1 its yaw acceleration).
         lo = max(H - 2, 0)
         track = state.frames[:, :, :, lo:].gather(2, c.view(B, 1, 1, 1, 1).expand(B, G, 1, H + self.frames - lo, F))
-        scored = score_centre(self.reward, scene, c, track.squeeze(2), state.collision, self.dt, self.lane_chunk)
+        offsets = None
+        if self.reward.lane_terms == "reference":
+            offsets = reference_lane_offsets(features, branches.references[:, :, :self.frames],
+                                             branches.reference_index, int(self.cfg_model.n_lon))
+        scored = score_centre(self.reward, scene, c, track.squeeze(2), state.collision, self.dt, self.lane_chunk,
+                              offsets)
         return TensorDict(
             center_states=scored.pop("center_states"), agents=state.frames[:, :, :, H:],
             agent_valid=branches.others_valid.expand(B, G, N), collision=state.collision, chosen=state.chosen,
@@ -581,8 +598,38 @@ def centre_lane_terms(scene: Scene, states: torch.Tensor, lane_chunk: int = LANE
     return tuple(x.reshape(states.shape[:3]) for x in terms)
 
 
+def reference_lane_offsets(features: TensorDict, candidates: torch.Tensor, candidate_index: torch.Tensor,
+                           n_lon: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """RIFT's lane terms (``traj_evaluator.py`` ``get_ref_line_info``, docs/reference.md): each candidate's own
+    planned points against its own reference line, not the rollout's states against the closest lane.
+
+    Args:
+        features: the featurizer's output ``[B]`` at the real states (``refs``: the reference lines in the centre's
+            frame, ``ref_point_valid``, ``origin``).
+        candidates: ``[B, G, T, 6]`` world frame; candidate_index: ``[B, G]`` int64 each one's index in its group
+            (reference-major: its reference line is ``index // n_lon``).
+    Returns:
+        ``d`` [m] the signed lateral offset of each point from the reference line (highway-env's sign), and
+        ``theta`` [rad] the point's heading minus the line's there (wrapped to [-pi, pi)), each ``[B, G, T]``;
+        0 where the line has fewer than two points (an invalid candidate).
+    """
+    refs = features["refs"][..., :2]  # [B, R, P, 2] centre frame
+    origin = features["origin"]
+    padded = torch.cat([refs, refs.new_zeros(*refs.shape[:-1], 4)], -1)
+    lines = to_world(padded, origin[:, None, :2], origin[:, None, 2])[..., :2]  # [B, R, P, 2]
+    line = (candidate_index // n_lon).clamp(max=refs.shape[1] - 1)  # [B, G]
+    B, G = line.shape
+    rows = torch.arange(B, device=line.device)[:, None]
+    polyline, valid = lines[rows, line], features["ref_point_valid"][rows, line]  # [B, G, P, 2], [B, G, P]
+    _, d, heading = project_to_polyline(candidates[..., :2], polyline[:, :, None], valid[:, :, None])
+    yaw = torch.atan2(candidates[..., 3], candidates[..., 2])
+    found = torch.isfinite(d)
+    return torch.where(found, d, 0.0), torch.where(found, wrap_to_pi(yaw - heading, "atan2"), 0.0)
+
+
 def score_centre(reward: RewardModel, scene: Scene, center: torch.Tensor, track: torch.Tensor,
-                 collision: torch.Tensor, dt: float, lane_chunk: int = LANE_CHUNK) -> dict[str, torch.Tensor]:
+                 collision: torch.Tensor, dt: float, lane_chunk: int = LANE_CHUNK,
+                 lane_offsets: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
     """6-7. The forward simulation's scoring of centre tracks: what a virtual branch earns, and what a real
     future earns under the same scorer (:mod:`forsim.fidelity` compares the two).
 
@@ -593,6 +640,9 @@ def score_centre(reward: RewardModel, scene: Scene, center: torch.Tensor, track:
             real frame before t=0 (frame -1, then 0), which gives frame 1 its yaw acceleration where the scene
             has it; with ``K = T + 1`` (a one-frame history) frame 1's yaw acceleration is 0.
         collision: ``[B, G, T]`` bool per frame; dt: the frame [s].
+        lane_offsets: ``(d, theta)`` ``[B, G, T]`` to score instead of the track's offsets to its closest lane
+            (``reward.lane_terms: reference``: :func:`reference_lane_offsets`); the speed limit and off-road stay
+            the closest lane's.
     Returns:
         ``center_states [B, G, T, F]`` (frames 1..T), ``offroad``, ``reward [B, G, T]``, ``returns [B, G]`` (the
         discounted return that stops at the first collision).
@@ -607,6 +657,8 @@ def score_centre(reward: RewardModel, scene: Scene, center: torch.Tensor, track:
     yaw_acc[..., 0] = torch.where(before[:, None], yaw_acc[..., 0], 0.0)
     center_states = track[:, :, -T:]
     d, theta, v_max, offroad = centre_lane_terms(scene, center_states, lane_chunk)
+    if lane_offsets is not None:
+        d, theta = lane_offsets
     step = reward.step_reward(speed, acc, yaw_acc, d, theta, v_max, collision, offroad)
     return dict(center_states=center_states, offroad=offroad, reward=step, returns=reward.returns(step, collision))
 
