@@ -11,8 +11,9 @@ line (RIFT's ``traj_evaluator.py`` ``get_ref_line_info``: the candidate of refer
 :func:`forsim.rollout.forward.reference_lane_offsets`), so a lane change is scored against the lane it heads to;
 or (``lane_terms: closest``) the rollout's states against their closest lane (highway-env's
 ``get_closest_lane_index``), which makes a lane change cheaper. The executed real transitions have no candidate:
-their d and theta are always to the closest lane. The velocity term's upper bound is the closest lane's speed
-limit (CARLA's RIFT used a fixed 20 m/s; highway-env roads are faster).
+their d and theta are always to the closest lane. The velocity term's upper bound ``v_max`` is the closest lane's
+speed limit (``reward.v_max: null``, the default: highway-env's roads are faster than CARLA's towns), or a fixed
+bound (``reward.v_max=20``: RIFT's CARLA setting; an ablation row, ``sweep=ablations``).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ class DenseWeights:
     centering: float = -0.6
     velocity: float = 0.1
     velocity_min: float = 3.0
+    v_max: float | None = None  # [m/s] the velocity term's upper bound; None: the closest lane's speed limit
     time: float = -0.1
 
 
@@ -170,6 +172,8 @@ class DenseRewardModel(RewardModel):
         self.weights = DenseWeights(**weights)
 
     def terms(self, speed, acc, yaw_acc, d, theta, v_max, collision, offroad) -> dict[str, torch.Tensor]:
+        if self.weights.v_max is not None:  # a fixed bound (RIFT's CARLA setting: 20 m/s) instead of the lane's
+            v_max = torch.full_like(v_max, self.weights.v_max)
         return dense_terms(speed, acc, yaw_acc, d, theta, v_max, collision, offroad, self.weights)
 
 

@@ -14,6 +14,7 @@ CONFIG_KEYS = ("_target_", "name", "gamma", "lane_terms")  # a reward config's k
 # What the forward simulation's d and theta are measured against (forsim.reward): RIFT's, each candidate's own
 # points against its own reference line; or the rollout's states against their closest lane.
 LANE_TERMS = ("reference", "closest")
+NULLABLE = ("v_max",)  # weights that may be null (DenseWeights.v_max: the lane's speed limit)
 
 
 def reward_problems(reward, key: str = "reward", weights: Sequence[str] | None = None,
@@ -29,5 +30,5 @@ def reward_problems(reward, key: str = "reward", weights: Sequence[str] | None =
         if weights is not None and name not in weights:
             r.add(f"{r.key(name)}: {model} has no such weight; it takes {', '.join(weights)}")
         else:
-            r.number(name)
+            r.number(name, nullable=name in NULLABLE)
     return r.problems

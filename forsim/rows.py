@@ -23,16 +23,16 @@ __all__ = ["IDENTITY", "IDENTITY_KEYS", "LATER_IDENTITY", "run_identity", "Row",
            "presets_of", "paradigm_pairs", "row_of"]
 
 # The identity columns of ``metrics.csv`` (what ran), in order.
-IDENTITY = ("experiment", "algo", "rollout", "others", "demos", "env", "world", "budget", "seed")
+IDENTITY = ("experiment", "algo", "rollout", "others", "demos", "env", "world", "budget", "v_max", "seed")
 # Where each identity column is in a run's config.
 IDENTITY_KEYS = {"experiment": "experiment", "algo": "algo.name", "rollout": "rollout.name", "others": "others.name",
                  "demos": "demos.name", "env": "env.name", "world": "world.name", "budget": "budget.name",
-                 "seed": "seed"}  # world: the one world=auto chose
+                 "v_max": "reward.v_max", "seed": "seed"}  # world: the one world=auto chose
 # Identity columns a run may predate (``metrics.csv`` without them is still usable, and complete): each is then
 # taken from the run's ``.hydra/config.yaml``, or is this value where the config predates it too (before the
 # ``demos`` group, the driving logs were the closed-loop world's own: ``demos=matched``; before the ``world``
-# group, highway-env was the real domain).
-LATER_IDENTITY = {"demos": "matched", "world": "highway_env"}
+# group, highway-env was the real domain; before ``reward.v_max``, the velocity bound was the lane's: None).
+LATER_IDENTITY = {"demos": "matched", "world": "highway_env", "v_max": None}
 # The driving logs of the paper's rows: another domain's drivers (``conf/demos/human.yaml``), as Pluto's
 # nuPlan logs are to CARLA. ``demos=matched`` (the closed-loop world's own drivers) is an ablation row.
 PAPER_DEMOS = "human"
@@ -73,10 +73,11 @@ class Row:
         return all(identity.get(k) == v for k, v in self.choices.items())
 
 
-def _rl(algo: str, rollout: str | None = None, others: str | None = None, demos: str = PAPER_DEMOS) -> dict[str, str]:
-    """The choices of a row: the algo and the driving logs, plus the forward simulation where the algo
-    uses one."""
-    out = {"algo": algo, "demos": demos}
+def _rl(algo: str, rollout: str | None = None, others: str | None = None, demos: str = PAPER_DEMOS,
+        v_max: float | None = None) -> dict[str, str]:
+    """The choices of a row: the algo, the driving logs and the velocity term's bound (``reward.v_max``: None, the
+    lane's speed limit), plus the forward simulation where the algo uses one."""
+    out = {"algo": algo, "demos": demos, "v_max": v_max}
     if rollout is not None:
         out.update(rollout=rollout, others=others)
     return out
@@ -104,6 +105,11 @@ ROWS: tuple[Row, ...] = (
     # Not in the paper: IL pre-trained on logs of the closed-loop world's own drivers (no domain shift).
     Row("I", "il_matched", "Pluto, matched logs", "il_matched", _rl("il", demos="matched"), "ablation", 2,
         reference=True, ablation=True),
+    # Not in the paper: RIFT's CARLA bound of the velocity reward (20 m/s) instead of the lane's speed limit.
+    Row("I", "rift_vmax20", "RIFT-Pluto, v_max 20 m/s", "rift_vmax20", _rl("rift", *RIFT_SIM, v_max=20.0),
+        "ablation", 2, reference=True, ablation=True),
+    Row("I", "forsim_vmax20", "ForSim-Pluto, v_max 20 m/s", "forsim_vmax20", _rl("rift", *FORSIM_SIM, v_max=20.0),
+        "ablation", 2, reference=True, ablation=True),
     # Table II: centre-agent paradigms under RIFT's objective (* constant-action other agents).
     Row("II", "perfect_tracking+constant_action", "Perfect Tracking*", "center_perfect_tracking",
         _rl("rift", "perfect_tracking", "constant_action"), group=0),

@@ -1,6 +1,7 @@
 # @package _global_
 # The ablation rows of Tables I-III (forsim.rows, ablation=True: settings the paper fixes, varied; today
-# IL pre-trained on logs of the closed-loop world's own drivers, demos=matched) x seeds 0, 1, 2. Their
+# IL pre-trained on logs of the closed-loop world's own drivers, demos=matched, and RIFT's and ForSim's rows
+# with RIFT's CARLA bound of the velocity reward, reward.v_max=20) x seeds 0, 1, 2. Their
 # tables: python -m forsim.tables outputs/sweeps/main outputs/sweeps/ablations.
 #   python -m forsim.run -m sweep=ablations [hydra.launcher.n_jobs=2]
 threads: 1              # one torch thread per job: parallel jobs share the cores

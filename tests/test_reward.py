@@ -135,3 +135,26 @@ def test_the_reward_is_chosen_by_target_and_checks_its_arguments():
         DenseRewardModel(gamma=1.5)
     with pytest.raises(ConfigError, match="reward.comfort: SparseRewardModel .* has no such weight"):
         SparseRewardModel("sparse", comfort=-0.8)
+
+
+def test_a_fixed_velocity_bound_replaces_the_lane_speed_limit():
+    """reward.v_max=20 (RIFT's CARLA bound): at 25 m/s on a 30 m/s lane the velocity term pays nothing; with the
+    default (null: the lane's limit) it pays 0.1 x 25."""
+    from forsim.reward import DenseRewardModel
+
+    args = [torch.tensor([25.0]), torch.zeros(1), torch.zeros(1), torch.zeros(1), torch.zeros(1),
+            torch.tensor([30.0]), torch.zeros(1, dtype=torch.bool), torch.zeros(1, dtype=torch.bool)]
+    assert float(DenseRewardModel().terms(*args)["velocity"]) == pytest.approx(2.5)
+    assert float(DenseRewardModel(v_max=20.0).terms(*args)["velocity"]) == 0.0
+    assert float(DenseRewardModel(v_max=20.0).terms(*[torch.tensor([15.0]), *args[1:]])["velocity"]) == \
+        pytest.approx(1.5)
+
+
+def test_the_velocity_bound_rows_run_in_the_ablation_sweep():
+    from forsim.config import compose
+    from forsim.rows import presets_of, row_of, run_identity
+
+    assert {"rift_vmax20", "forsim_vmax20"} <= set(presets_of("I", ablation=True))
+    for preset, table_key in (("rift_vmax20", "rift_vmax20"), ("rift", "rift")):
+        cfg = compose([f"experiment={preset}"])
+        assert row_of("I", run_identity(cfg)).key == table_key  # the bound tells the rows apart

@@ -13,4 +13,6 @@ velocity_alignment: 0.05
 centering: -0.6           # x 1[cos th > 0.5] (|d| - 0.05 / exp(|d| - 0.5))
 velocity: 0.1             # x max(cos th, 0) 1[velocity_min < |v| < v_max] |v|
 velocity_min: 3.0
+v_max: null               # [m/s] the velocity term's upper bound; null: the closest lane's speed limit (30 on the
+                          # highway); RIFT's CARLA setting is 20: the ablation rows rift_vmax20, forsim_vmax20
 time: -0.1                # x 1[|v| > 0 or |a| > 0]

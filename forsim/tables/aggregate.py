@@ -64,8 +64,12 @@ TABLES = (
 
 # --- lines: a row's runs split by their config ------------------------------------------------------
 
-# The config groups that rows choose (``Row.choices``): their keys vary from row to row by definition.
-ROW_GROUPS = frozenset(IDENTITY_KEYS[k].split(".")[0] for r in ROWS for k in r.choices)
+# The config groups that rows choose by name (``Row.choices`` of a ``<group>.name``), and the single keys they choose
+# (``reward.v_max``): these vary from row to row by definition.
+ROW_GROUPS = frozenset(IDENTITY_KEYS[k].split(".")[0] for r in ROWS for k in r.choices
+                       if IDENTITY_KEYS[k].endswith(".name") or "." not in IDENTITY_KEYS[k])
+ROW_KEYS = frozenset(IDENTITY_KEYS[k] for r in ROWS for k in r.choices
+                     if IDENTITY_KEYS[k].split(".")[0] not in ROW_GROUPS)
 UNKNOWN = (("config", "unknown (no readable .hydra/config.yaml)"),)
 
 
@@ -98,7 +102,7 @@ class Line:
 def context_keys(runs: Sequence[Run]) -> list[str]:
     """The keys outside ``ROW_GROUPS`` that tell the configs of ``runs`` apart (see the module docstring)."""
     return label_keys([r.config for r in runs if r.config is not None],
-                      keep=lambda key: key.split(".")[0] not in ROW_GROUPS)
+                      keep=lambda key: key.split(".")[0] not in ROW_GROUPS and key not in ROW_KEYS)
 
 
 def lines_of(row: Row, members: Sequence[Run], context: Sequence[str] = ()) -> list[tuple[Line, list[Run]]]:

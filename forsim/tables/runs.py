@@ -70,6 +70,7 @@ class Run:
     env: str | None = None
     world: str | None = None
     budget: str | None = None
+    v_max: float | None = None  # reward.v_max (None: the lane's speed limit)
     seed: int | None = None
     metrics: dict[str, float] = field(default_factory=dict)
     tables: dict[str, str] = field(default_factory=dict)  # table name -> row key, of the tables produced
