@@ -101,8 +101,9 @@ def discounted_return(reward: torch.Tensor, collision: torch.Tensor, gamma: floa
 def group_advantage(returns: torch.Tensor, valid: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
     """Group-relative advantage ``(r - mean) / (std + eps)`` over the valid candidates of each group.
 
-    returns, valid: ``[..., G]``. The std is the unbiased one (torch's default, as RIFT). Invalid
-    candidates get 0; a group with a single valid candidate gets 0 too.
+    returns, valid: ``[..., G]``. The std is the population one, as RIFT's ``np.std`` (``traj_evaluator.py``
+    ``get_grpo_advantage``, docs/reference.md). Invalid candidates get 0; a group with a single valid candidate gets
+    0 too.
     """
     valid = valid.bool()
     # In float64: returns of ~50 with a spread of a few cm would otherwise lose zero mean to rounding.
@@ -110,7 +111,7 @@ def group_advantage(returns: torch.Tensor, valid: torch.Tensor, eps: float = 1e-
     n = valid.sum(-1, keepdim=True).clamp(min=1)
     r = torch.where(valid, returns64, 0.0)
     mean = r.sum(-1, keepdim=True) / n
-    var = ((r - mean) ** 2 * valid).sum(-1, keepdim=True) / (n - 1).clamp(min=1)
+    var = ((r - mean) ** 2 * valid).sum(-1, keepdim=True) / n
     adv = (returns64 - mean) / (var.sqrt() + eps)
     return torch.where(valid & (n > 1), adv, 0.0).to(returns.dtype)
 

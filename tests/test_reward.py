@@ -87,9 +87,9 @@ def test_group_advantage_zero_mean_unit_std_over_valid_candidates():
     for b in range(5):
         av = a[b][valid[b]]
         assert av.mean().abs() < 1e-5
-        assert av.std() == pytest.approx(1.0, abs=1e-4)
+        assert av.std(correction=0) == pytest.approx(1.0, abs=1e-4)  # the population std, RIFT's np.std
         assert torch.all(a[b][~valid[b]] == 0)
-    hand = (r[0][valid[0]] - r[0][valid[0]].mean()) / (r[0][valid[0]].std() + 1e-5)
+    hand = (r[0][valid[0]] - r[0][valid[0]].mean()) / (r[0][valid[0]].std(correction=0) + 1e-5)
     assert torch.allclose(a[0][valid[0]], hand)
 
 

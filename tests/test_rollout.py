@@ -488,7 +488,7 @@ def test_advantages_are_group_relative_over_valid_candidates(cfg):
     adv = out["advantages"]
     for b in range(2):
         a = adv[b][valid[b]]
-        assert abs(float(a.mean())) < 1e-5 and float(a.std()) == pytest.approx(1.0, abs=1e-3)
+        assert abs(float(a.mean())) < 1e-5 and float(a.std(correction=0)) == pytest.approx(1.0, abs=1e-3)
     assert (adv[1, 4:] == 0).all()
     none = make_sim(cfg, PerfectTracking(), ConstantAction())(scene, torch.tensor([1, -1]), cand, valid)
     assert not none["valid"][1].any() and (none["advantages"][1] == 0).all()
