@@ -129,13 +129,22 @@ def test_group_loss_means_over_valid_candidates_then_rows():
     assert out["entropy"].item() == pytest.approx((math.log(2) + math.log(4)) / 2, rel=1e-5)
 
 
-def test_grpo_kl_term_is_the_exact_categorical_kl():
+def test_grpo_kl_term_is_rifts_or_the_exact_categorical_kl():
     p = uniform(planner())
     td = group_batch([[0.5, 0.5, 0.0]], [[0.0, 0.0, 0.0]], valid=[[True, True, False]], ref_p=[[0.2, 0.8, 0.3]])
-    out = GRPOLoss(p)(td)
+    out = GRPOLoss(p, kl="exact")(td)
     kl = 0.5 * math.log(0.5 / 0.2) + 0.5 * math.log(0.5 / 0.8)  # KL(pi || pi_ref) over the valid pair
     assert out["loss_kl"].item() == pytest.approx(0.2 * kl, rel=1e-5)
     assert out["kl_ref"].item() == pytest.approx(kl, rel=1e-5)
+    # RIFT's (the default): F.kl_div(log pi, pi_ref) elementwise, averaged over the 2 valid candidates
+    rift = (0.2 * math.log(0.2 / 0.5) + 0.8 * math.log(0.8 / 0.5)) / 2  # KL(pi_ref || pi) / G
+    out = GRPOLoss(p)(td)
+    assert out["loss_kl"].item() == pytest.approx(0.2 * rift, rel=1e-5)
+    elementwise = F.kl_div(torch.log(torch.tensor([0.5, 0.5])), torch.tensor([0.2, 0.8]), reduction="none").mean()
+    assert out["loss_kl"].item() == pytest.approx(0.2 * float(elementwise), rel=1e-5)  # torch's, as RIFT calls it
+    assert out["kl_ref"].item() == pytest.approx(kl, rel=1e-5)  # the diagnostic stays KL(pi || pi_ref)
+    with pytest.raises(ValueError, match="kl='k3'"):
+        GRPOLoss(p, kl="k3")
     assert out["loss_objective"].item() == pytest.approx(0.0, abs=1e-7)
     # The helper agrees with torch's KL on random logits, masked candidates included.
     a, b = torch.randn(5, 6), torch.randn(5, 6)

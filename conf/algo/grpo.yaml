@@ -6,3 +6,4 @@ loss:
   _target_: forsim.algos.grpo.GRPOLoss
   dual_clip: null
   kl_coef: 0.2
+  kl: rift              # RIFT's F.kl_div(log pi, pi_ref) averaged over the candidates: KL(pi_ref || pi) / G; exact: KL(pi || pi_ref)

@@ -139,11 +139,18 @@ def make_actor(policy: nn.Module, query_key="query", valid_key="valid", action_k
                               distribution_class=torch.distributions.Categorical, return_log_prob=True)
 
 
+# The reference-KL term of a group loss: "rift", RIFT's grpo_trainer.py (F.kl_div(log pi, pi_ref, reduction="none")
+# averaged over the valid (row, candidate) pairs: KL(pi_ref || pi) / G); "exact", KL(pi || pi_ref) per row, averaged.
+KL_FORMS = ("rift", "exact")
+
+
 class GroupClipLoss(LossModule):
     """Group-relative clipped policy loss over every candidate of a CBV's group (RIFT, GRPO).
 
-    ``L = -mean_rows( (1/G_valid) sum_{i valid} psi(rho_i, A_i) ) + kl_coef * mean_rows KL(pi || pi_ref)``
-    with ``rho_i = pi(i | s) / pi_old(i | s)``; rows without a valid candidate are left out.
+    ``L = -mean_rows( (1/G_valid) sum_{i valid} psi(rho_i, A_i) ) + kl_coef * KL term``
+    with ``rho_i = pi(i | s) / pi_old(i | s)``; rows without a valid candidate are left out. The KL term
+    (:data:`KL_FORMS`): ``kl="exact"``, ``mean_rows KL(pi || pi_ref)``; ``kl="rift"``, RIFT's
+    ``mean_{valid (row, i)} pi_ref_i (log pi_ref_i - log pi_i)``, i.e. ``KL(pi_ref || pi) / G_valid``.
 
     Keys (``set_keys`` renames them): ``query [b, G, D]``, ``valid [b, G]``, ``old_logits [b, G]``,
     ``group_advantage [b, G]`` and, when ``kl_coef > 0``, ``ref_logits [b, G]``.
@@ -164,12 +171,15 @@ class GroupClipLoss(LossModule):
     needs = frozenset({Need.GROUP_ADVANTAGE})
 
     def __init__(self, policy: nn.Module, clip_epsilon: float = 0.2, dual_clip: float | None = None,
-                 kl_coef: float = 0.0):
+                 kl_coef: float = 0.0, kl: str = "exact"):
         super().__init__()
         if dual_clip is not None and dual_clip <= 1.0:
             raise ValueError(f"dual_clip={dual_clip}: the dual-clip constant c must be > 1")
+        if kl not in KL_FORMS:
+            raise ValueError(f"kl={kl!r}: one of {', '.join(KL_FORMS)}")
         self.score_head = score_head_of(policy)
         self.clip_epsilon, self.dual_clip, self.kl_coef = float(clip_epsilon), dual_clip, float(kl_coef)
+        self.kl = kl
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -188,9 +198,13 @@ class GroupClipLoss(LossModule):
         out = TensorDict(loss_objective=-masked_mean(objective, rows))
         ref = tensordict.get(k.ref_logits, None)
         if ref is not None:
-            kl_ref = categorical_kl(logp, masked_log_softmax(ref, valid).detach(), valid)
-            if self.kl_coef > 0:
+            ref_logp = masked_log_softmax(ref, valid).detach()
+            kl_ref = categorical_kl(logp, ref_logp, valid)
+            if self.kl_coef > 0 and self.kl == "exact":
                 out["loss_kl"] = self.kl_coef * masked_mean(kl_ref, rows)
+            elif self.kl_coef > 0:  # RIFT's F.kl_div(log pi, pi_ref), elementwise, averaged over the valid candidates
+                elementwise = ref_logp.exp() * (ref_logp - logp)
+                out["loss_kl"] = self.kl_coef * masked_mean(elementwise, valid)
             out["kl_ref"] = masked_mean(kl_ref, rows).detach()
         elif self.kl_coef > 0:
             raise KeyError(f"kl_coef={self.kl_coef} needs the frozen reference policy's logits under {k.ref_logits!r}")
