@@ -309,3 +309,19 @@ def test_play_runs_out_so_every_measured_row_sees_its_horizon():
     assert (rows["step"] < 3).all()
     held = batch["agents", "mask"][:, :3] & (batch["agents", "agent_index"][:, :3] >= 0) & window.starts[:, :3, None]
     assert len(rows) == int(held.sum())  # every held slot of the measured steps, whatever its outcome
+
+
+@pytest.mark.slow
+def test_a_single_branch_scores_as_it_does_in_its_group(tiny_cfg, tiny_pretrained):
+    """Stage A rolls out the executed candidate alone (G = 1). Under perfect tracking the centre follows the
+    candidate's points whatever the others do, so wherever neither world collides single and stepwise prediction
+    must give the same return (a re-prediction once wrote into the t=0 features, which the lane terms read)."""
+    from forsim.fidelity import measure
+
+    pairs = {"single": ("perfect_tracking", "single"), "stepwise": ("perfect_tracking", "stepwise")}
+    result = measure(tiny_cfg, tiny_pretrained.planner, tiny_pretrained.predictor, pairs, episodes=4, states=0,
+                     progress=False)
+    a, b = result.parts["A"]["single"], result.parts["A"]["stepwise"]
+    quiet = (a.virtual == 0) & (b.virtual == 0)
+    assert quiet.sum() > 10
+    np.testing.assert_allclose(a.return_err[quiet], b.return_err[quiet], atol=1e-4)

@@ -168,7 +168,9 @@ class Prediction:
         slot.scatter_(1, at, torch.arange(K, device=index.device).expand(A, K))
         covered = torch.zeros(A, n_agents + 1, dtype=torch.bool, device=index.device)
         covered.scatter_(1, at, ok)
-        return cls(points=out["trajectories"], origin=features["origin"], slot=slot[:, :n_agents],
+        # origin is copied: a re-prediction writes into this prediction in place, and the features are the states'
+        # own (the t=0 features also give the reference lane terms).
+        return cls(points=out["trajectories"], origin=features["origin"].clone(), slot=slot[:, :n_agents],
                    covered=covered[:, :n_agents], batch_size=[A])
 
     def live(self, age: torch.Tensor) -> torch.Tensor:
