@@ -312,16 +312,25 @@ def test_play_runs_out_so_every_measured_row_sees_its_horizon():
 
 
 @pytest.mark.slow
-def test_a_single_branch_scores_as_it_does_in_its_group(tiny_cfg, tiny_pretrained):
+def test_a_single_branch_scores_as_it_does_in_its_group(cache_dir, tiny_pretrained):
     """Stage A rolls out the executed candidate alone (G = 1). Under perfect tracking the centre follows the
     candidate's points whatever the others do, so wherever neither world collides single and stepwise prediction
     must give the same return (a re-prediction once wrote into the t=0 features, which the lane terms read)."""
     from forsim.fidelity import measure
 
     pairs = {"single": ("perfect_tracking", "single"), "stepwise": ("perfect_tracking", "stepwise")}
-    result = measure(tiny_cfg, tiny_pretrained.planner, tiny_pretrained.predictor, pairs, episodes=4, states=0,
-                     progress=False)
+    result = measure(["budget=tiny", f"cache_dir={cache_dir}"], tiny_pretrained.planner, tiny_pretrained.predictor,
+                     pairs, episodes=4, states=0, progress=False)
     a, b = result.parts["A"]["single"], result.parts["A"]["stepwise"]
     quiet = (a.virtual == 0) & (b.virtual == 0)
     assert quiet.sum() > 10
     np.testing.assert_allclose(a.return_err[quiet], b.return_err[quiet], atol=1e-4)
+
+
+def test_a_pair_keeps_the_overrides_of_its_groups():
+    from forsim.fidelity import pair_config
+
+    cfg = pair_config(["budget=tiny", "others.held=acceleration", "rollout.replan_period=0.1", "others=single",
+                       "collision=contact"], "trajectory_tracking", "constant_action")
+    assert cfg.rollout.name == "trajectory_tracking" and cfg.others.name == "constant_action"
+    assert cfg.others.held == "acceleration" and cfg.rollout.replan_period == 0.1 and cfg.collision.name == "contact"

@@ -37,7 +37,8 @@ FIGURE = (("B", "rho", "Spearman rho with real Q^pi"), ("B", "recall", "collisio
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("overrides", nargs="*", help="config overrides (budget=small env=highway seed=0 ...)")
+    p.add_argument("overrides", nargs="*", help="config overrides (budget=small env=highway seed=0 ...); a key of "
+                   "rollout or others (others.held=acceleration) holds for every pair")
     p.add_argument("--states", type=int, default=128, help="Stage B: real states, every candidate of each copied "
                    "(0: Stage A only)")
     p.add_argument("--episodes", type=int, default=64, help="Stage A: closed-loop episodes (probe-range seeds)")
@@ -182,8 +183,8 @@ def run(args: argparse.Namespace) -> None:
     if cfg.world.name != "torch" and args.states:
         print("Stage B needs world=torch: highway-env's World (a road network of Python objects, vehicles with "
               "their own generators) cannot be copied per candidate cheaply; Stage A only.", flush=True)
-    result = measure(cfg, pre.planner, pre.predictor, pairs, episodes=args.episodes, states=args.states,
-                     steps=args.steps)
+    result = measure(list(args.overrides), pre.planner, pre.predictor, pairs, episodes=args.episodes,
+                     states=args.states, steps=args.steps)
     info = result.info
     print(f"played {info['episodes']} episodes x {info['steps']} steps in {info['play_s']:.0f} s "
           f"({info['world']}): {info['rows']} Stage A rows, {info['states']} Stage B states")

@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,12 +53,13 @@ from forsim.fidelity.real import (
     realised_returns,
     stage_a_rows,
 )
+from forsim.rollout.forward import ForwardSimulator
 from forsim.scene import Scene
 
 log = logging.getLogger(__name__)
 
 __all__ = ["MEASURES", "REAL_MODES", "STAGE_A", "STAGE_B", "FidelityResult", "Window", "fidelity_seeds", "measure",
-           "stage_a_scalars", "difference"]
+           "pair_config", "stage_a_scalars", "difference"]
 
 # The bench's episodes: probe-range seeds from this index on (the probe set, forsim.probe, takes the first ones).
 FIDELITY_SEED_INDEX = 50_000
@@ -84,8 +85,10 @@ class FidelityResult:
 
 @dataclass
 class _StageB:
-    """Stage B's states as they were drawn: the virtual side's inputs and the real references."""
+    """Stage B's states as they were drawn: the virtual side's inputs and the real references (``batched``: the
+    real world can be copied, ``world=torch``)."""
 
+    batched: bool = True
     scene: list = field(default_factory=list)
     center: list = field(default_factory=list)
     candidates: list = field(default_factory=list)
@@ -111,41 +114,77 @@ def _snapshot_steps(steps: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(1, steps - 1, SNAPSHOTS)}) if steps > 1 else []
 
 
-def measure(cfg, planner, predictor, pairs: Mapping[str, tuple[str, str]], episodes: int = 64, states: int = 128,
-            steps: int | None = None, chunk: int = 512, progress: bool = True) -> FidelityResult:
+def pair_config(overrides: Sequence[str], rollout: str, others: str):
+    """The config of one (rollout, others) pair: ``overrides`` (a run's, but its own ``rollout=`` / ``others=``
+    choices) with the pair's choices, so that a key override of the groups (``others.held=...``,
+    ``rollout.replan_period=...``) holds for every pair."""
+    from forsim.config import compose
+
+    kept = [o for o in overrides if o.split("=", 1)[0].lstrip("+~") not in ("rollout", "others")]
+    return compose([*kept, f"rollout={rollout}", f"others={others}"])
+
+
+def measure(overrides: Sequence[str], planner, predictor, pairs: Mapping[str, tuple[str, str]], episodes: int = 64,
+            states: int = 128, steps: int | None = None, chunk: int = 512, progress: bool = True) -> FidelityResult:
     """Stage A on ``episodes`` closed-loop episodes of ``steps`` decision steps each (default the probe set's
     duration, ``budget.probe.duration``; each played on for a horizon's run-out), and Stage B on about ``states``
-    of their states (``world=torch``; 0: none), for every pair of ``pairs`` (label -> (rollout, others)); ``cfg``
-    gives the real domain, the model sizes, the reward and the horizon. ``planner``, ``predictor``: the
-    (pre-trained) policy and predictor."""
+    of their states (``world=torch``; 0: none), for every pair of ``pairs`` (label -> (rollout, others)), each pair's
+    config :func:`pair_config` of ``overrides`` (the real domain, the model sizes, the reward, the collision check
+    and the horizon are theirs). ``planner``, ``predictor``: the (pre-trained) policy and predictor."""
     from hydra.utils import instantiate
 
-    from forsim.envs.batched import make_closed_loop_env
-    from forsim.policy import TrafficPolicy
-    from forsim.viz import _group_cfg, make_simulator
+    from forsim.config import compose
 
     t0 = time.perf_counter()
-    T, dt = int(cfg.model.horizon), float(cfg.env.dt)
+    cfg = compose(list(overrides))
     reward = instantiate(cfg.reward)
+    aligned = instantiate(pair_config(overrides, "aligned", cfg.others.name).rollout)
+    batch, stage_b, frames = _closed_loop(cfg, planner, reward, aligned, episodes, states, steps)  # 1.
+    t_play = time.perf_counter() - t0
+    rows, scene, real_a = _stage_a_real(cfg, batch, frames, reward)  # 2.
+    b_inputs = stage_b.stacked() if stage_b.real else None
+    parts: dict[str, dict[str, pd.DataFrame]] = {"A": {}, "B": {}}
+    for label, (center_name, others_name) in pairs.items():  # 3. each pair's virtual futures against the real ones
+        t1 = time.perf_counter()
+        sim = ForwardSimulator.from_cfg(pair_config(overrides, center_name, others_name), planner, predictor)
+        parts["A"][label] = stage_a_parts(_executed(sim, scene, rows, chunk), real_a, float(cfg.env.dt))
+        if b_inputs is not None:
+            b_scene, b_center, b_cand, b_real = b_inputs
+            out = _chunked(sim, b_scene, b_center, b_cand, b_real["valid"], chunk)
+            parts["B"][label] = stage_b_parts(dict(out.items()), b_real, float(cfg.env.dt))
+        log.info("fidelity %s: %.1f s", label, time.perf_counter() - t1)
+        if progress:
+            print(f"  {label}: simulated in {time.perf_counter() - t1:.1f} s", flush=True)
+    table = pd.concat([summary(parts[s], s) for s in ("A", "B") if parts[s]], ignore_index=True)
+    info = dict(rows=len(rows), states=0 if b_inputs is None else len(b_inputs[1]), episodes=episodes,
+                steps=batch.batch_size[1] - math.ceil(int(cfg.model.horizon) / frames),
+                world="torch" if stage_b.batched else "highway_env", play_s=t_play, total_s=time.perf_counter() - t0)
+    return FidelityResult(parts, table, info)
+
+
+def _closed_loop(cfg, planner, reward, aligned, episodes: int, states: int, steps: int | None):
+    """1. The greedy closed loop on the bench's seeds, ``steps`` decision steps (default the probe duration) and a
+    horizon's run-out; on ``world=torch``, Stage B's copies at about ``states`` of its states. Returns the batch
+    ``[E, S]``, the Stage B states (:class:`_StageB`) and the frames per decision step."""
+    from forsim.envs.batched import make_closed_loop_env
+    from forsim.envs.highway import GROUP
+    from forsim.policy import TrafficPolicy
+
+    T = int(cfg.model.horizon)
     env = make_closed_loop_env(cfg, batch=episodes, reward=reward)
-    batched = bool(env.batch_size)
     if steps is None:
         steps = round(float(cfg.budget.probe.duration) / float(cfg.env.decision_period))
     policy = TrafficPolicy(planner.eval(), cfg.model, mode="greedy")
-    horizon_steps = math.ceil(T / env.frames)
-    stage_b = _StageB()
+    stage_b = _StageB(batched=bool(env.batch_size))
     on_state = None
-    if batched and states > 0:
+    if stage_b.batched and states > 0:
         snapshots = _snapshot_steps(steps)
         per_snapshot = math.ceil(states / max(len(snapshots), 1))
         generator = torch.Generator().manual_seed(int(cfg.seed))
-        aligned = instantiate(_group_cfg(cfg, "rollout", "aligned"))  # the real world re-planning as aligned does
 
         def on_state(t, env, td):
             if t not in snapshots:
                 return
-            from forsim.envs.highway import GROUP
-
             ok = td[GROUP, "mask"] & (td[GROUP, "agent_index"] >= 0) & ~env.world.done[:, None]
             worlds, slots = ok.nonzero(as_tuple=True)
             pick = torch.randperm(len(worlds), generator=generator)[:per_snapshot]
@@ -153,37 +192,25 @@ def measure(cfg, planner, predictor, pairs: Mapping[str, tuple[str, str]], episo
                 stage_b.add(env, td, worlds[pick], slots[pick], policy, aligned, reward, T)
 
     with torch.inference_mode():
-        batch = play(env, policy, fidelity_seeds(int(cfg.seed), episodes), steps + horizon_steps, on_state)
-    t_play = time.perf_counter() - t0
-    rows = stage_a_rows(Window.from_batch(batch, env.frames, run_out=horizon_steps), T)
+        batch = play(env, policy, fidelity_seeds(int(cfg.seed), episodes), steps + math.ceil(T / env.frames), on_state)
+    return batch, stage_b, env.frames
+
+
+def _stage_a_real(cfg, batch, frames: int, reward):
+    """2. Stage A's rows (:func:`stage_a_rows`), their scenes, and what the real world did (the real side of
+    :func:`stage_a_parts`, the realised returns scored with the executed candidates' lane terms)."""
+    T = int(cfg.model.horizon)
+    rows = stage_a_rows(Window.from_batch(batch, frames, run_out=math.ceil(T / frames)), T)
     scene = Scene.from_tensordict(rows["scene"])
-    R = len(rows)
-    r = torch.arange(R)
+    r = torch.arange(len(rows))
     executed = rows["executed"][:, None]
     offsets = candidate_lane_offsets(reward, scene, rows["center"], rows["candidates"][r, rows["executed"]][:, None],
                                      executed, cfg.model)
-    real_a = dict(future=rows["future"], future_valid=rows["future_valid"], collision=rows["collision"],
-                  center=rows["center"], current=scene.current, present=scene.current_valid,
-                  returns=realised_returns(reward, scene, rows["center"], rows["future"][r, rows["center"]],
-                                           rows["collision"], dt, offsets))
-    b_inputs = stage_b.stacked() if stage_b.real else None
-    parts: dict[str, dict[str, pd.DataFrame]] = {"A": {}, "B": {}}
-    for label, (center_name, others_name) in pairs.items():
-        t1 = time.perf_counter()
-        sim = make_simulator(cfg, planner, predictor, center_name, others_name)
-        virtual = _executed(sim, scene, rows, chunk)
-        parts["A"][label] = stage_a_parts(virtual, real_a, dt)
-        if b_inputs is not None:
-            b_scene, b_center, b_cand, b_real = b_inputs
-            out = _chunked(sim, b_scene, b_center, b_cand, b_real["valid"], chunk)
-            parts["B"][label] = stage_b_parts(dict(out.items()), b_real, dt)
-        log.info("fidelity %s: %.1f s", label, time.perf_counter() - t1)
-        if progress:
-            print(f"  {label}: simulated in {time.perf_counter() - t1:.1f} s", flush=True)
-    table = pd.concat([summary(parts[s], s) for s in ("A", "B") if parts[s]], ignore_index=True)
-    info = dict(rows=R, states=0 if b_inputs is None else len(b_inputs[1]), episodes=episodes, steps=steps,
-                world="torch" if batched else "highway_env", play_s=t_play, total_s=time.perf_counter() - t0)
-    return FidelityResult(parts, table, info)
+    real = dict(future=rows["future"], future_valid=rows["future_valid"], collision=rows["collision"],
+                center=rows["center"], current=scene.current, present=scene.current_valid,
+                returns=realised_returns(reward, scene, rows["center"], rows["future"][r, rows["center"]],
+                                         rows["collision"], float(cfg.env.dt), offsets))
+    return rows, scene, real
 
 
 def _executed(sim, scene: Scene, rows: TensorDict, chunk: int) -> dict[str, torch.Tensor]:
