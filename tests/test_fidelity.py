@@ -246,6 +246,7 @@ def test_the_bench_prints_both_stages_and_writes_its_files(tmp_path, cache_dir):
     assert bad.returncode != 0 and "unknown ['aligned+nothing']" in bad.stderr
 
 
+@pytest.mark.slow
 def test_the_real_q_of_the_executed_candidate_is_what_the_real_world_then_did():
     """Stage B's copy that executes the greedy candidate and re-plans greedily replays the original world: its
     real Q^pi equals the realised return of the original's own future, scored the same way."""
@@ -285,6 +286,7 @@ def test_the_real_q_of_the_executed_candidate_is_what_the_real_world_then_did():
     torch.testing.assert_close(real["returns"][0, executed], done, rtol=0, atol=0)
 
 
+@pytest.mark.slow
 def test_play_runs_out_so_every_measured_row_sees_its_horizon():
     from forsim.envs.batched import make_batched_env
     from forsim.fidelity.real import Window, play, stage_a_rows
