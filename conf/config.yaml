@@ -10,6 +10,7 @@ defaults:
   - others: stepwise
   - collision: rift        # the virtual collision check: RIFT's inflated boxes of the other agents (contact: bare boxes)
   - reward: dense
+  - schedule: rift         # the fine-tuners' learning rate: RIFT's warm-up cosine per iteration, decayed x 0.9 a round (constant: algo.optimizer.lr)
   - budget: small
   - demos: human          # whose driving logs pre-train the policy (human: another domain; matched: the world's)
   - metrics: default

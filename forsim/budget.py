@@ -35,9 +35,10 @@ RULES: dict[str, dict[str, tuple[str, dict]]] = {
     "pretrain": {"epochs": (WHOLE, {}), "batch_size": (WHOLE, {}), "patience": (WHOLE, {}),
                  "val_fraction": (FRACTION, {}),  # the held-out share of the episodes
                  "lr": (POSITIVE, {}), "radius": (POSITIVE, {})},
-    # torch_worlds: on world=torch, the worlds that collect at once (null allowed)
+    # torch_worlds: on world=torch, the worlds that collect at once (null allowed); batch_size: the fine-tuners'
+    # mini-batch (algo.batch_size reads it)
     "finetune": {"iterations": (WHOLE, {}), "steps_per_iteration": (WHOLE, {}),
-                 "torch_worlds": (WHOLE, {"nullable": True})},
+                 "torch_worlds": (WHOLE, {"nullable": True}), "batch_size": (WHOLE, {})},
     "probe": {"episodes": (WHOLE, {"maximum": SEEDS_PER_KIND["probe"], "why": "the probe seeds of a run seed"}),
               "duration": (POSITIVE, {}), "states": (WHOLE, {})},
     # episodes: on either world (forsim.evaluate.eval_episodes; a budget sets each world's with forsim.by_world)

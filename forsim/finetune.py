@@ -12,7 +12,9 @@ Per iteration:
    pre-trained policy's logits (grpo);
 4. the rows go into a ``ReplayBuffer`` (``LazyTensorStorage``, ``SamplerWithoutReplacement``) and
    ``cfg.algo.epochs`` epochs of ``cfg.algo.batch_size`` mini-batches train the algorithm's ``LossModule`` (the scoring
-   head, plus the value net for ppo / rtr) with AdamW and a gradient-norm clip; for prediction-based
+   head, plus the value net for ppo / rtr) with AdamW and a gradient-norm clip, the learning rate stepped per epoch by
+   ``cfg.schedule`` (:mod:`forsim.schedule`: RIFT's warm-up cosine, each iteration's peak 0.9 x the last's, on a fresh
+   optimiser; ``schedule=constant``); for prediction-based
    rollouts (``others=single|stepwise``) with rift / grpo the predictor is fine-tuned on the same
    batch with its composite loss, the targets being the real futures of the other agents.
 
@@ -65,6 +67,7 @@ from forsim.pretrain import batch as pretrain_batch
 from forsim.probe import ProbeSet
 from forsim.recipes import algo_problems
 from forsim.rollout.hook import ForwardSimulationHook
+from forsim.schedule_checks import schedule_problems
 
 log = logging.getLogger(__name__)
 
@@ -142,7 +145,7 @@ class FineTuner(Checkpointed):
     checkpoint_name, checkpoint_version = CHECKPOINT, CHECKPOINT_VERSION
 
     def __init__(self, cfg: DictConfig, pre: Pretrained, run_dir: Path, progress: bool = True) -> None:
-        check(stage_problems("finetune", cfg.budget.finetune) + algo_problems(cfg.algo))
+        check(stage_problems("finetune", cfg.budget.finetune) + algo_problems(cfg.algo) + schedule_problems(cfg))
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
         a, m = cfg.algo, cfg.model
         self.dt, self.device = float(cfg.env.dt), run_device(cfg)
@@ -163,12 +166,13 @@ class FineTuner(Checkpointed):
         self.hook = ForwardSimulationHook.from_cfg(cfg, self.old_planner, self.predictor) if uses_rollout else None
         self.train_predictor = uses_rollout and self.hook.simulator.others.uses_predictor
         self.params = list(self.loss.parameters())
-        make_optimizer = instantiate(a.optimizer)  # a partial: the parameters are given here
-        self.opt = make_optimizer(self.params)
+        self.make_optimizer = instantiate(a.optimizer)  # a partial: the parameters are given here
+        self.opt = self.make_optimizer(self.params)
+        self.make_schedule = instantiate(cfg.schedule.build)  # a partial: (optimiser, iteration, epochs)
         self.pred_opt = None
         if self.train_predictor:
             self.predictor.requires_grad_(True)
-            self.pred_opt = make_optimizer(self.predictor.parameters())
+            self.pred_opt = self.make_optimizer(self.predictor.parameters())
         # The real step's reward: the algo's own (cfg.algo.step_reward, a reward config) or the run's.
         reward = a.get("step_reward") or cfg.reward
         # world=torch: budget.finetune.torch_worlds worlds at once
@@ -265,14 +269,26 @@ class FineTuner(Checkpointed):
         steps = TensorDict(scene=scene, future=future, future_valid=future_valid, batch_size=[T])
         return rows, steps
 
-    def update(self, rows: TensorDict, steps: TensorDict) -> dict[str, float]:
+    def start_round(self, iteration: int) -> torch.optim.lr_scheduler.LRScheduler:
+        """The learning-rate schedule of round ``iteration`` (``cfg.schedule``, :mod:`forsim.schedule`), on a fresh
+        optimiser where the protocol starts each round with one (RIFT's)."""
+        if self.cfg.schedule.fresh_optimizer:
+            self.opt = self.make_optimizer(self.params)
+        return self.make_schedule(self.opt, iteration=iteration, epochs=int(self.cfg.algo.epochs))
+
+    def update(self, rows: TensorDict, steps: TensorDict, iteration: int = 0) -> dict[str, float]:
+        """Round ``iteration``'s ``algo.epochs`` passes over ``rows`` in mini-batches of ``algo.batch_size``, the
+        learning rate stepped after each pass (:meth:`start_round`); the mean of each loss term and diagnostic, the
+        mean learning rate (``lr``) and the optimiser steps."""
         bs = int(self.cfg.algo.batch_size)
         rb = ReplayBuffer(storage=LazyTensorStorage(len(rows), device=rows["query"].device),
                           sampler=SamplerWithoutReplacement(), batch_size=bs)
         rb.extend(rows.exclude("candidates", *FIDELITY_KEYS))
+        schedule = self.start_round(iteration)
         sums: dict[str, float] = {}
         count = 0
         for _ in range(int(self.cfg.algo.epochs)):
+            lr = self.opt.param_groups[0]["lr"]
             for _ in range(math.ceil(len(rows) / bs)):
                 mb = rb.sample()
                 terms = self.loss(mb)
@@ -282,12 +298,13 @@ class FineTuner(Checkpointed):
                 grad_norm = torch.nn.utils.clip_grad_norm_(self.params, float(self.cfg.algo.max_grad_norm))
                 self.opt.step()
                 record = {k: v.item() for k, v in terms.items() if v.numel() == 1}
-                record.update(loss_total=float(total.detach()), grad_norm=float(grad_norm))
+                record.update(loss_total=float(total.detach()), grad_norm=float(grad_norm), lr=lr)
                 if self.train_predictor:
                     record.update(self.predictor_step(steps, mb))
                 for k, v in record.items():
                     sums[k] = sums.get(k, 0.0) + v
                 count += 1
+            schedule.step()
         return {**{k: v / max(count, 1) for k, v in sums.items()}, "optimizer_steps": count}
 
     def fidelity(self, rows: TensorDict, steps: TensorDict) -> dict[str, float]:
@@ -341,7 +358,7 @@ class FineTuner(Checkpointed):
             rows, steps = self.rows(batch)
             t_rows = time.perf_counter() - t0 - t_collect
             try:
-                scalars = self.update(rows, steps)
+                scalars = self.update(rows, steps, it)
             except NonFiniteLossError as err:
                 raise NonFiniteLossError(f"{err} at iteration {it + 1}: stopping; the last good checkpoint "
                                          f"(iteration {start if it == start else it}) is kept in "

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 import pandas as pd
+import pytest
 
 from forsim.evallog import read_eval_log
 from forsim.metrics import metrics_csv_columns
@@ -32,4 +33,10 @@ def test_the_main_job_runs_tiny_in_process_and_writes_its_folder(cache_dir, tiny
     episodes = pd.read_csv(tmp_path / "episode_metrics.csv")
     assert len(episodes) == cfg.budget.eval.episodes == 2  # world=auto took the batched world (tiny: 2 episodes there)
     assert (tmp_path / "finetune.pt").exists() and (tmp_path / "training_curves.png").exists()
+    # RIFT's protocol (schedule=rift): iteration 1's mean rate is the mean of its 16 passes' warm-up cosine
+    lr = pd.read_csv(tmp_path / "finetune" / "scalars" / "lr.csv", header=None)
+    peak, floor = 1e-4, 0.9e-4
+    passes = [peak * (e + 1) / 3 if e < 3 else floor + (peak - floor) * (1 + math.cos(math.pi * (e - 3) / 13)) / 2
+              for e in range(cfg.algo.epochs)]
+    assert lr.iloc[0, 1] == pytest.approx(sum(passes) / len(passes), rel=1e-6)
     assert run_in_folder(cfg, tmp_path) == {}  # a complete folder is reported complete, not run again

@@ -22,5 +22,6 @@ optimizer:
   lr: 1.0e-4
   weight_decay: 1.0e-5
 max_grad_norm: 0.5
-epochs: 8               # passes over each iteration's rows
-batch_size: 32          # rows per mini-batch (optimiser steps per iteration: epochs x rows / batch_size)
+epochs: 16              # passes over each iteration's rows (RIFT's 16; the rate per pass: conf/schedule/)
+batch_size: ${budget.finetune.batch_size}  # rows per mini-batch: the budget's (small: 16 of about 256 rows, RIFT's 16
+                        # mini-batches a pass; paper: RIFT's 256)

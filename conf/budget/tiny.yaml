@@ -14,6 +14,7 @@ finetune:
   iterations: 1
   steps_per_iteration: 8  # real decision steps collected per iteration
   torch_worlds: 2         # on world=torch: worlds collected from at once (steps_per_iteration / this each)
+  batch_size: 16             # rows per fine-tuning mini-batch (algo.batch_size reads it)
 probe:                   # held-out states on which fine-tuning's movement is measured (forsim.probe)
   episodes: 1
   duration: 4.0           # [s] per probe episode

@@ -35,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", default="highway", help="env config whose states are simulated (highway, merge, "
                                                     "roundabout, intersection)")
     p.add_argument("--pairs", default="all", help=f"comma-separated labels of {list(FORWARD_PAIRS)}, or all")
+    p.add_argument("--replan-periods", default="",
+                   help="comma-separated rollout.replan_period values [s] each pair is timed at, side by side "
+                        "(e.g. 0.5,0.1; default: the rollout config's own)")
     p.add_argument("--loop-states", type=int, default=4, help="states run by the per-branch loop")
     p.add_argument("--memory-model", default="paper", help="model config of the peak-memory run")
     p.add_argument("--memory-B", type=int, default=256, help="states of the peak-memory run")
@@ -53,11 +56,13 @@ def _forward_models(cfg, seed: int):
     return Planner.from_cfg(cfg.model, dt=cfg.env.dt).eval(), Predictor.from_cfg(cfg.model, dt=cfg.env.dt).eval()
 
 
-def _forward_sim(model: str, label: str, planner, predictor, env: str = "highway"):
+def _forward_sim(model: str, label: str, planner, predictor, env: str = "highway", replan_period: str = ""):
+    """The forward simulation of pair ``label`` (``replan_period``: a ``rollout.replan_period`` override [s])."""
     from forsim.rollout.forward import ForwardSimulator
 
     rollout, others = FORWARD_PAIRS[label]
-    cfg = compose([f"model={model}", f"rollout={rollout}", f"others={others}", f"env={env}"])
+    extra = [f"rollout.replan_period={replan_period}"] if replan_period else []
+    cfg = compose([f"model={model}", f"rollout={rollout}", f"others={others}", f"env={env}", *extra])
     return ForwardSimulator.from_cfg(cfg, planner, predictor)
 
 
@@ -136,17 +141,21 @@ def run(args: argparse.Namespace) -> None:
     print(f"{'pair':<34} {'ms/state':>9} {'x step':>7} {'total s':>8} {'featurize':>9} {'planner':>8} "
           f"{'predictor':>9} {'planner rows':>12}")
     batched = {}
+    periods = [p for p in args.replan_periods.split(",") if p] or [""]
     for label in labels:
-        sim = _forward_sim(args.model, label, planner, predictor, args.env)
-        sim(scene[:2], center[:2], candidates[:2], valid[:2])  # warm-up
-        t0 = time.perf_counter()
-        out = sim(scene, center, candidates, valid)
-        sec = time.perf_counter() - t0
-        batched[label] = (out, sec)
-        s = sim.stats
-        print(f"{label:<34} {sec / args.B * 1e3:>9.1f} {sec / args.B / step_s:>7.2f} {sec:>8.2f} "
-              f"{s['featurize_s']:>9.2f} {s['planner_s']:>8.2f} {s['predictor_s']:>9.2f} {s['planner_rows']:>12}",
-              flush=True)
+        for period in periods:
+            sim = _forward_sim(args.model, label, planner, predictor, args.env, period)
+            sim(scene[:2], center[:2], candidates[:2], valid[:2])  # warm-up
+            t0 = time.perf_counter()
+            out = sim(scene, center, candidates, valid)
+            sec = time.perf_counter() - t0
+            if period == periods[0]:
+                batched[label] = (out, sec)
+            s = sim.stats
+            name = f"{label} @{period}s" if period else label
+            print(f"{name:<34} {sec / args.B * 1e3:>9.1f} {sec / args.B / step_s:>7.2f} {sec:>8.2f} "
+                  f"{s['featurize_s']:>9.2f} {s['planner_s']:>8.2f} {s['predictor_s']:>9.2f} "
+                  f"{s['planner_rows']:>12}", flush=True)
 
     # The per-branch loop on the first states: float32 timings per branch against the batched run at B
     # states; equality checked in float64 (float32 results differ by the networks' batch-size-dependent
@@ -157,7 +166,7 @@ def run(args: argparse.Namespace) -> None:
     speedups = {}
     for label in [x for x in ("rift", "forsim") if x in batched]:
         # The machine may be shared: loop and batched runs interleaved twice, the best of each kept.
-        sim = _forward_sim(args.model, label, planner, predictor, args.env)
+        sim = _forward_sim(args.model, label, planner, predictor, args.env, periods[0])
         out, sec = batched[label]
         loop_s = math.inf
         for rep in range(2):
@@ -169,7 +178,7 @@ def run(args: argparse.Namespace) -> None:
                 sim(scene, center, candidates, valid)
                 sec = min(sec, time.perf_counter() - t0)
         f32_diff, _ = _max_diff(out[:n], loop)
-        sim64 = _forward_sim(args.model, label, p64, q64, args.env)
+        sim64 = _forward_sim(args.model, label, p64, q64, args.env, periods[0])
         a = sim64(scene64, center[:n], candidates[:n].double(), valid[:n])
         b = per_branch_rollout(sim64, scene64, center[:n], candidates[:n].double(), valid[:n])
         f64_diff, equal = _max_diff(a, b)
