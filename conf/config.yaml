@@ -35,6 +35,10 @@ threads: null
 workers: null
 # A pre-trained checkpoint (forsim.pretrain) to use instead of the cached/pre-trained one.
 pretrain_checkpoint: null
+# How fine-tuning collects on the batched world (forsim.finetune): continuous, its episodes go on across the
+# iterations as RIFT collects across its rounds (the checkpoint keeps them, so a resumed run is exact); fresh,
+# each iteration starts new episodes from seeds of its own. world=highway_env always starts afresh.
+collection: continuous
 
 hydra:
   # Each attempt's composed config goes to a folder of its own; forsim.rundir makes it the run's .hydra/

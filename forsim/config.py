@@ -274,9 +274,9 @@ def group_problems(cfg: DictConfig) -> list[str]:
     (:mod:`forsim.envs.checks`), ``reward`` and an algo's ``step_reward`` (:mod:`forsim.reward_checks`), ``budget``
     (:mod:`forsim.budget`), ``algo`` (:mod:`forsim.recipes`; ``algo.recipe: frea``'s keys and ``budget.frea``:
     :mod:`forsim.frea.checks`), ``collision`` and ``others.held`` (:mod:`forsim.rollout.checks`), ``schedule``
-    (:mod:`forsim.schedule_checks`)."""
+    (:mod:`forsim.schedule_checks`), ``collection`` (:mod:`forsim.envs.checks`)."""
     from forsim.budget import budget_problems
-    from forsim.envs.checks import env_problems, world_problems
+    from forsim.envs.checks import collection_problems, env_problems, world_problems
     from forsim.models.checks import model_problems
     from forsim.recipes import algo_problems
     from forsim.reward_checks import reward_problems
@@ -287,7 +287,7 @@ def group_problems(cfg: DictConfig) -> list[str]:
                 + world_problems(lookup(cfg, "world")) + budget_problems(lookup(cfg, "budget"))
                 + algo_problems(lookup(cfg, "algo")) + reward_problems(lookup(cfg, "reward"))
                 + collision_problems(lookup(cfg, "collision")) + others_problems(lookup(cfg, "others"))
-                + schedule_problems(cfg))
+                + schedule_problems(cfg) + collection_problems(cfg))
     step_reward = lookup(cfg, "algo.step_reward")
     if step_reward is not MISSING and step_reward is not None:  # ppo, reinforce, rtr, rs: the real step's reward
         problems += reward_problems(step_reward, "algo.step_reward")

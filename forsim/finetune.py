@@ -21,8 +21,14 @@ Per iteration:
 Scalars go to TorchRL's ``CSVLogger`` (``<run>/finetune/scalars/*.csv``, one row per iteration). After
 every iteration a checkpoint (policy, predictor, value net, optimisers, RNG states, iteration) is
 written atomically to ``<run>/finetune.pt``; running the same command on the same run folder resumes
-after the last complete iteration (each iteration's collection starts from its own episode seed, so a
+after the last complete iteration (the checkpoint holds the collector's running episodes too, so a
 resumed run ends with the same weights as an uninterrupted one), and a complete run is not recomputed.
+
+Collection (``cfg.collection``): ``continuous`` (the default), the batched world's episodes run on across the
+iterations, as RIFT collects across its rounds, so fine-tuning sees whole episodes and not only their first
+``steps_per_iteration / torch_worlds`` decision steps; ``fresh``, each iteration starts new episodes from seeds of its
+own. highway-env's world (``world=highway_env``) always starts afresh: it cannot be checkpointed cheaply, and its
+one-world window (``steps_per_iteration`` steps) spans most of an episode already.
 A NaN or infinite loss stops the run naming the term; the last good checkpoint stays.
 """
 
@@ -56,6 +62,7 @@ from forsim.checks import check
 from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds
 from forsim.device import run_device
 from forsim.envs.batched import make_closed_loop_env
+from forsim.envs.checks import collection_problems
 from forsim.envs.highway import GROUP
 from forsim.fidelity import stage_a_scalars
 from forsim.fidelity.real import real_collisions, real_futures
@@ -72,9 +79,10 @@ from forsim.schedule_checks import schedule_problems
 log = logging.getLogger(__name__)
 
 CHECKPOINT = "finetune.pt"
-CHECKPOINT_VERSION = 1
-# The rows' keys that only the fidelity curve reads (forsim.fidelity), kept out of the replay buffer.
-FIDELITY_KEYS = ("real_collision", "real_known", "virtual_center_states", "virtual_collision")
+CHECKPOINT_VERSION = 2  # 2: the collector's running episodes ("episodes")
+# The rows' keys that only the fidelity curve and the collection's scalars read, kept out of the replay buffer.
+FIDELITY_KEYS = ("real_collision", "real_known", "virtual_center_states", "virtual_collision",
+                 "virtual_conflict")
 # Episode seeds of collection start after the driving logs' ones (same "train" range), one block of
 # this many per iteration so that every iteration starts from a seed of its own.
 SEEDS_PER_ITERATION = 1000
@@ -101,6 +109,20 @@ def collection_seed(cfg: DictConfig, iteration: int) -> int:
     return seed
 
 
+class RunningEpisodes:
+    """A batched env's running episodes as a checkpoint part (``state_dict`` / ``load_state_dict``:
+    :meth:`forsim.envs.batched.BatchedTrafficEnv.episodes_state`); None before the first collection."""
+
+    def __init__(self, env) -> None:
+        self.env = env
+
+    def state_dict(self) -> dict:
+        return self.env.episodes_state()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.env.load_episodes_state(state)
+
+
 def total_loss(terms: TensorDict) -> torch.Tensor:
     """The sum of a loss's ``loss_*`` terms, to back-propagate; raises :class:`NonFiniteLossError` naming the
     first term (or diagnostic) that is NaN or infinite."""
@@ -124,6 +146,17 @@ def truncate_scalars(run_dir: Path, iteration: int) -> None:
             csv.writer(f, lineterminator="\n").writerows(rows)
 
 
+def collection_scalars(rows: TensorDict, steps: TensorDict) -> dict[str, float]:
+    """The states the iteration's rows saw: their mean time into the episode [s] (``collection/episode_time_s``),
+    and, where the forward simulation ran, the share of rows with a virtual conflict (some candidate collides,
+    ``collection/conflict_share``)."""
+    time = steps["scene"].time[rows["step"]].float()
+    out = {"collection/episode_time_s": float(time.mean()) if len(rows) else float("nan")}
+    if "virtual_conflict" in rows.keys():
+        out["collection/conflict_share"] = float(rows["virtual_conflict"].float().mean()) if len(rows) else float("nan")
+    return out
+
+
 def closed_loop_scalars(batch: TensorDict, reward_name: str) -> dict[str, float]:
     """What the collected window says of the policy in closed loop: the mean CBV reward per decision
     step (under the collection's reward model, ``reward_name``), CBV collisions and off-road steps, and
@@ -145,7 +178,8 @@ class FineTuner(Checkpointed):
     checkpoint_name, checkpoint_version = CHECKPOINT, CHECKPOINT_VERSION
 
     def __init__(self, cfg: DictConfig, pre: Pretrained, run_dir: Path, progress: bool = True) -> None:
-        check(stage_problems("finetune", cfg.budget.finetune) + algo_problems(cfg.algo) + schedule_problems(cfg))
+        check(stage_problems("finetune", cfg.budget.finetune) + algo_problems(cfg.algo) + schedule_problems(cfg)
+              + collection_problems(cfg))
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
         a, m = cfg.algo, cfg.model
         self.dt, self.device = float(cfg.env.dt), run_device(cfg)
@@ -178,13 +212,16 @@ class FineTuner(Checkpointed):
         # world=torch: budget.finetune.torch_worlds worlds at once
         self.env = make_closed_loop_env(cfg, int(cfg.budget.finetune.torch_worlds), reward=reward)
         self.policy = TrafficPolicy(self.old_planner, m, mode=a.get("act", "greedy"))
+        # collection=continuous on the batched world: its episodes go on from one iteration to the next
+        self.continuous = cfg.get("collection", "continuous") == "continuous" and hasattr(self.env, "carry_on")
         self.logger: CSVLogger | None = None
 
     # --- checkpoints (forsim.checkpoint) ---
 
     def checkpointed(self) -> dict:
         return {"planner": self.planner, "predictor": self.predictor,
-                "value_net": getattr(self.loss, "value_net", None), "opt": self.opt, "pred_opt": self.pred_opt}
+                "value_net": getattr(self.loss, "value_net", None), "opt": self.opt, "pred_opt": self.pred_opt,
+                "episodes": RunningEpisodes(self.env) if self.continuous else None}
 
     def checkpoint_extras(self) -> dict:
         return {"iterations": int(self.cfg.budget.finetune.iterations)}
@@ -193,7 +230,14 @@ class FineTuner(Checkpointed):
 
     def collect(self, iteration: int) -> TensorDict:
         self.old_planner.load_state_dict(self.planner.state_dict())
-        self.env.set_seed(collection_seed(self.cfg, iteration))
+        if self.continuous and iteration > 0:  # the episodes of the last iteration (or of the checkpoint) go on
+            self.env.carry_on()
+            last = collection_seed(self.cfg, 0) + int(self.cfg.budget.finetune.iterations) * SEEDS_PER_ITERATION
+            if self.env._next_seed > last:
+                raise RuntimeError(f"collection=continuous started more than {last - collection_seed(self.cfg, 0)} "
+                                   "episodes, beyond the run's collection seeds: use collection=fresh")
+        else:
+            self.env.set_seed(collection_seed(self.cfg, iteration))
         steps = int(self.cfg.budget.finetune.steps_per_iteration)
         collector = Collector(self.env, self.policy, frames_per_batch=steps, total_frames=steps,
                               auto_register_policy_transforms=False)
@@ -365,6 +409,7 @@ class FineTuner(Checkpointed):
                                          f"{self.checkpoint_path}") from None
             scalars.update(probe.measure(self.planner))
             scalars.update(closed_loop_scalars(batch, self.env.reward_model.name))
+            scalars.update(collection_scalars(rows, steps))
             scalars.update({"rows": len(rows), "time/steps_per_s": batch.numel() / t_collect,
                             "time/collect_s": t_collect, "time/advantage_s": t_rows,
                             "time/update_s": time.perf_counter() - t0 - t_collect - t_rows})

@@ -14,9 +14,10 @@ from forsim.checkpoint import Checkpointed, run_key
 from forsim.finetune import FineTuner
 from forsim.frea.ppo import FREATrainer
 
-# The keys, in order, of the checkpoints written before forsim.checkpoint: a run resumes from either.
+# The keys, in order, of the trainers' checkpoints (those written before forsim.checkpoint, and FineTuner's
+# version 2, which adds the collector's running episodes).
 FINETUNE_KEYS = ["version", "key", "iteration", "iterations", "metrics", "planner", "predictor", "value_net", "opt",
-                 "pred_opt", "rng"]
+                 "pred_opt", "episodes", "rng"]
 FREA_KEYS = ["version", "key", "iteration", "metrics", "actor", "critic", "opt", "sched", "rng"]
 CFG = OmegaConf.create({"seed": 0, "budget": {"finetune": {"iterations": 2}}})
 
@@ -29,6 +30,7 @@ def _finetuner(run_dir, value_net: bool) -> FineTuner:
     if value_net:
         tuner.loss.value_net = nn.Linear(2, 1)
     tuner.opt, tuner.pred_opt = torch.optim.AdamW(tuner.planner.parameters()), None
+    tuner.continuous = False  # collection=fresh (or highway-env's world): no running episodes
     return tuner
 
 
@@ -51,6 +53,7 @@ def _step(trainer: FREATrainer) -> None:
 def test_the_trainers_write_the_checkpoint_keys_of_before(tmp_path):
     state = _finetuner(tmp_path, value_net=True).state(1, {"loss": 1.0})
     assert list(state) == FINETUNE_KEYS and state["iterations"] == 2 and state["pred_opt"] is None
+    assert state["episodes"] is None
     assert state["version"] == FineTuner.checkpoint_version and state["key"] == run_key(CFG)
     assert _finetuner(tmp_path, value_net=False).state(1, {})["value_net"] is None
     assert list(_frea(tmp_path).state(1, {})) == FREA_KEYS

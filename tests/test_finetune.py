@@ -54,6 +54,60 @@ def test_every_algo_completes_tiny_with_finite_losses_and_scalars(algo, cache_di
             assert name not in ("fidelity/rows", "fidelity/real_collisions") or values.map(math.isfinite).all()
 
 
+def test_running_episodes_survive_a_checkpoint_and_a_new_collector_bit_for_bit(tmp_path):
+    """collection=continuous: a new Collector's reset goes on with the episodes (once), and an env of the same
+    config loaded with the saved episodes steps on as the original does."""
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import step_mdp
+
+    from forsim.config import compose
+    from forsim.envs.batched import make_batched_env
+    from forsim.models.planner import Planner
+    from forsim.policy import TrafficPolicy
+
+    cfg = compose(["budget=tiny", "world=torch"])
+    torch.manual_seed(0)
+    policy = TrafficPolicy(Planner.from_cfg(cfg.model, dt=cfg.env.dt).eval(), cfg.model)
+    env = make_batched_env(cfg, batch=3, seed=5)
+    td = env.reset()
+    for _ in range(3):
+        td = step_mdp(env.step(policy(td)))
+    time = env.world.time.clone()
+    assert (time > 0).all()
+    torch.save(env.episodes_state(), tmp_path / "episodes.pt")
+    other = make_batched_env(cfg, batch=3, seed=99)  # other seeds, other episodes: the state replaces them
+    other.load_episodes_state(torch.load(tmp_path / "episodes.pt", weights_only=False))
+    env.carry_on()
+    for e in (env, other):  # a new collector's first reset returns the running episodes, dones cleared
+        carried = e.reset()
+        assert torch.equal(carried["scene", "agents"], td["scene", "agents"]) and not carried["done"].any()
+        assert torch.equal(e.world.time, time)
+    batches = []
+    for e in (env, other):
+        e.carry_on()  # the check above took the carry-on: once more, for the collector's own reset
+        collector = Collector(e, policy, frames_per_batch=3 * 4, total_frames=3 * 4,
+                              auto_register_policy_transforms=False)
+        batches.append(next(iter(collector)))
+        collector.shutdown()
+    assert torch.equal(batches[0]["scene", "time"], batches[1]["scene", "time"])
+    assert (batches[0]["scene", "time"][:, 0] > 0).all()  # it went on: the first collected step is not t = 0
+    for key in (("next", "scene", "agents"), ("next", "agents", "reward"), ("agents", "action")):
+        assert torch.equal(batches[0][key], batches[1][key]), key
+    fresh = env.reset()  # carry_on holds once: the next full reset starts new episodes
+    assert (env.world.time == 0).all() and not fresh["done"].any()
+    with pytest.raises(ValueError, match="another batch"):
+        make_batched_env(cfg, batch=2, seed=0).load_episodes_state(other.episodes_state())
+
+
+def test_collection_is_continuous_by_default_and_a_bad_choice_is_a_config_error():
+    from forsim.config import ConfigError, compose, validate
+
+    assert compose([]).collection == "continuous"
+    with pytest.raises(ConfigError, match="collection='sometimes': one of continuous"):
+        validate(compose(["collection=sometimes"]))
+    validate(compose(["collection=fresh"]))
+
+
 def _weights(out):
     return [t.clone() for t in out.planner.score_head.state_dict().values()] + \
         [t.clone() for t in out.predictor.state_dict().values()]
@@ -84,6 +138,11 @@ def test_resume_after_interruption_gives_the_straight_run_weights(cache_dir, tin
         assert torch.equal(a, b)
     rows = pd.read_csv(tmp_path / "b" / "finetune" / "scalars" / "rows.csv", header=None)
     assert rows[0].tolist() == [1, 2]  # one row per iteration, none duplicated by the resume
+    # collection=continuous (the default): the second iteration went on with the first's episodes, resumed or not
+    for folder in ("a", "b"):
+        time = pd.read_csv(tmp_path / folder / "finetune" / "scalars" / "collection" / "episode_time_s.csv",
+                           header=None)[1]
+        assert time[1] > time[0], folder
 
     # A complete run folder is reported and not recomputed.
     monkeypatch.setattr(FineTuner, "collect", lambda self, it: pytest.fail("recomputed a complete run"))

@@ -163,6 +163,7 @@ class BatchedTrafficEnv(EnvBase):
         self._ctrl = self.pid.init_state((self.E, self.n_cbv), dtype=dtype, device=device)
         self._next_seed = int(seed)
         self._last: TensorDictBase | None = None
+        self._carry_on = False
         if world is None:
             self.world.reset(list(range(self.E)))
         self._make_specs(self.world.scene(self.selector.slots))
@@ -179,6 +180,45 @@ class BatchedTrafficEnv(EnvBase):
         new._last = None if self._last is None else self._last[index]
         new._next_seed = self._next_seed
         return new
+
+    # --- running episodes across collectors (forsim.finetune, collection=continuous) ---------------------
+
+    def episodes_state(self) -> dict:
+        """The worlds' running episodes as copies of tensors: the world's state and history, the drivers', the CBV
+        slots, their PID windows, the last observation and the seed counter. :meth:`load_episodes_state` on an env
+        of the same config makes it step on bit for bit as this one would (tested): a fine-tuning checkpoint keeps
+        its collector's episodes with it."""
+        w = self.world
+        state = {f"world.{n}": getattr(w, n).clone() for n in (*w.STATE, *w.HISTORY)}
+        if w.drivers is not None:
+            state.update({f"drivers.{n}": getattr(w.drivers, n).clone() for n in w.drivers.STATE})
+        state.update(slots=self.selector.slots.clone(), ctrl=self._ctrl.clone(), next_seed=self._next_seed,
+                     last=None if self._last is None else self._last.clone())
+        return state
+
+    def load_episodes_state(self, state: Mapping) -> None:
+        """Make this env's worlds those of :meth:`episodes_state` ``state`` (from an env of the same config and
+        batch); the next reset without ``"_reset"`` goes on with them (:meth:`carry_on`)."""
+        if tuple(state["slots"].shape) != tuple(self.selector.slots.shape):
+            raise ValueError(f"episodes of {tuple(state['slots'].shape)} worlds x CBV slots cannot be loaded into "
+                             f"an env of {tuple(self.selector.slots.shape)}: the checkpoint is of another batch")
+        w = self.world
+        for name in (*w.STATE, *w.HISTORY):
+            setattr(w, name, state[f"world.{name}"].clone().to(self.device))
+        if w.drivers is not None:
+            for name in w.drivers.STATE:
+                setattr(w.drivers, name, state[f"drivers.{name}"].clone().to(self.device))
+        self.selector.slots = state["slots"].clone().to(self.device)
+        self._ctrl = state["ctrl"].clone().to(self.device)
+        self._next_seed = int(state["next_seed"])
+        self._last = None if state["last"] is None else state["last"].clone().to(self.device)
+        self.carry_on()
+
+    def carry_on(self) -> None:
+        """Let the next full reset (one without ``"_reset"``, e.g. a new ``Collector``'s) return the worlds as they
+        are, their episodes going on, instead of starting new ones; once. Nothing to carry on (no episode yet): a
+        reset as usual."""
+        self._carry_on = self._last is not None
 
     # --- specs ---------------------------------------------------------------------------------------
 
@@ -233,6 +273,13 @@ class BatchedTrafficEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         root = None if tensordict is None else tensordict.get("_reset", None)
+        if self._carry_on and root is None:  # carry_on(): a new collector goes on with the running episodes
+            self._carry_on = False
+            out = self._last.clone()
+            for key in ("done", "terminated", "truncated", (GROUP, "done"), (GROUP, "terminated"),
+                        (GROUP, "truncated")):
+                out.get(key).zero_()
+            return out
         if self._last is not None and tensordict is not None and (root is None or not bool(root.any())):
             out = self._last.clone()  # only freed CBV slots: the episodes go on
             for key in ("done", "terminated", "truncated"):

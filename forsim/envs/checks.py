@@ -16,6 +16,9 @@ SHARED_KEYS = ("dt", "decision_period", "n_cbv")  # a scenario of the mix must a
 SHAPE_KEYS = ("max_agents", "history", "max_lanes")  # the Scene's shape (under a mix, the mix's for every scenario)
 CROP_KEYS = ("lane_spacing", "crop_back", "crop_ahead")  # [m] the lane export (under a mix, each scenario's own)
 WORLDS = ("torch", "highway_env")  # world.name (world=auto resolves to one of them)
+# cfg.collection, how fine-tuning collects (forsim.finetune): the batched world's episodes go on across the
+# iterations, or each iteration starts new ones
+COLLECTIONS = ("continuous", "fresh")
 
 
 def env_problems(env, key: str = "env") -> list[str]:
@@ -86,3 +89,12 @@ def world_problems(world, key: str = "world") -> list[str]:
     if r.one_of("name", WORLDS) == "torch":
         return r.problems + torch_world_problems(world, key)
     return r.problems
+
+
+def collection_problems(cfg) -> list[str]:
+    """What is wrong with ``cfg.collection`` (:data:`COLLECTIONS`; absent: continuous)."""
+    value = lookup(cfg, "collection")
+    if value is MISSING or value in COLLECTIONS:
+        return []
+    return [f"collection={value!r}: one of continuous (the batched world's episodes go on across the fine-tuning's "
+            "iterations; the default) or fresh (each iteration starts new episodes)"]

@@ -42,7 +42,9 @@ class ForwardSimulationHook(TensorDictModuleBase):
                       executed: torch.Tensor | None = None) -> TensorDict:
         """``returns``, ``group_advantage [b, G]`` of ``b`` (state, CBV) pairs, in chunks of states; with the executed
         candidates ``executed [b]``, also their virtual rollouts: ``virtual_center_states [b, T, F]`` and
-        ``virtual_collision [b, T]`` (the fidelity curve's virtual side, :func:`forsim.fidelity.stage_a_scalars`)."""
+        ``virtual_collision [b, T]`` (the fidelity curve's virtual side, :func:`forsim.fidelity.stage_a_scalars`), and
+        ``virtual_conflict [b]``: some valid candidate of the group collides in the forward simulation (a row where the
+        collision term can decide the advantages)."""
         parts = []
         for i in range(0, center.shape[0], self.chunk):
             sl = slice(i, i + self.chunk)
@@ -52,6 +54,7 @@ class ForwardSimulationHook(TensorDictModuleBase):
                 k = torch.arange(out.shape[0], device=executed.device)
                 part["virtual_center_states"] = out["center_states"][k, executed[sl]]
                 part["virtual_collision"] = out["collision"][k, executed[sl]]
+                part["virtual_conflict"] = (out["collision"].any(-1) & valid[sl]).any(-1)
             parts.append(part)
         if not parts:  # nothing collected (no CBV in the window)
             empty = torch.zeros(valid.shape, dtype=torch.float32, device=valid.device)
