@@ -11,11 +11,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from forsim.bench import env, evallog, fidelity, forward, parity, planner, world
+from forsim.bench import env, evallog, fidelity, forward, parity, planner, predictor, world
 
 # name -> benchmark module
 COMMANDS = {"planner": planner, "env": env, "forward": forward, "world": world, "parity": parity, "evallog": evallog,
-            "fidelity": fidelity}
+            "fidelity": fidelity, "predictor": predictor}
 
 
 def main(argv: list[str] | None = None) -> None:
