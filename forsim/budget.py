@@ -33,6 +33,7 @@ RULES: dict[str, dict[str, tuple[str, dict]]] = {
               "duration": (POSITIVE, {})},
     # patience: epochs without a better held-out loss before stopping; radius [m]: samples near the AV
     "pretrain": {"epochs": (WHOLE, {}), "batch_size": (WHOLE, {}), "patience": (WHOLE, {}),
+                 "predictor_epochs": (WHOLE, {}), "predictor_patience": (WHOLE, {}),  # the predictor's own
                  "val_fraction": (FRACTION, {}),  # the held-out share of the episodes
                  "lr": (POSITIVE, {}), "radius": (POSITIVE, {})},
     # torch_worlds: on world=torch, the worlds that collect at once (null allowed); batch_size: the fine-tuners'

@@ -5,13 +5,14 @@ frames) is in the log. Before training, the longitudinal modes' anchor accelerat
 training futures (:func:`fit_lon_accel`). For a sample, the planner's *target mode* is the reference
 line the vehicle actually drives on (least mean lateral offset of its logged future to each reference
 line) and, on that line, the longitudinal mode whose anchor is closest to the logged future; that
-candidate alone is regressed (winner-takes-all). The loss is
+candidate alone is regressed (winner-takes-all). The planner's loss is
 
-    L1(winner positions) + SmoothL1(winner headings, velocities) + CE(scores, target mode) + predictor loss
+    L1(winner positions) + SmoothL1(winner headings, velocities) + CE(scores, target mode)
 
-with the predictor's targets the logged futures of the centre vehicle's K neighbours. Episodes are
-split into training and held-out episodes; training stops early when the held-out loss stops
-improving, and keeps the best weights.
+Then the predictor is trained on its own (own optimiser, gradient clip and ``budget.pretrain.predictor_epochs``) by
+the paper's composite loss (:func:`forsim.models.predictor.predictor_loss`), its targets the logged futures of the
+centre vehicle's K neighbours. Episodes are split into training and held-out episodes; each model's training stops
+early when its held-out loss stops improving, and keeps its best weights.
 
 The result is cached like the logs (``<cache_dir>/pretrain/<hash>.pt``, keyed by the config that
 makes it, atomic, file-locked, in layers: ``forsim.cache``): every fine-tuning run of a sweep with the same
@@ -50,9 +51,9 @@ from forsim.sim import agent_state, state_to_points
 
 log = logging.getLogger(__name__)
 
-# 9: the predictor's own sizes, stacked-history agent encoder; 8: residuals on anchors fitted for minADE
-# (0.4 m/s^2 apart), assigned by anchor
-PRETRAIN_VERSION = 9
+# 10: the predictor trained after the planner, with its own optimiser, clip and epochs; 9: the predictor's own sizes,
+# stacked-history agent encoder; 8: residuals on anchors fitted for minADE (0.4 m/s^2 apart), assigned by anchor
+PRETRAIN_VERSION = 10
 # The model keys a checkpoint must agree on to be loaded into a model built from cfg.model.
 MODEL_KEYS = ("d_model", "n_heads", "encoder_layers", "decoder_layers", "n_ref", "n_lon", "horizon",
               "n_neighbors", "n_lanes", "lane_points", "lane_spacing", "ref_points", "ref_spacing", "lateral_tau",
@@ -196,8 +197,8 @@ def target_mode(target: torch.Tensor, refs: torch.Tensor, ref_point_valid: torch
     return ref, ade.argmin(-1)
 
 
-def losses(planner: Planner, predictor: Predictor, b: TensorDict, dt: float) -> TensorDict:
-    """Pre-training loss terms (scalars) of one batch; ``loss`` is their sum."""
+def planner_losses(planner: Planner, b: TensorDict) -> TensorDict:
+    """The planner's pre-training loss terms (scalars) of one batch; ``loss`` is their sum."""
     f = b["features"]
     out = planner(f)
     traj, logits = out["trajectories"], out["logits"]
@@ -213,11 +214,23 @@ def losses(planner: Planner, predictor: Predictor, b: TensorDict, dt: float) -> 
     loss_traj = (F.l1_loss(winner[..., :2], b["target"][..., :2])
                  + F.smooth_l1_loss(winner[..., 2:], b["target"][..., 2:]))
     loss_score = F.cross_entropy(logits.reshape(n, R * Nl), ref * Nl + lon)
-    pred = predictor(f)["trajectories"]
-    p = predictor_loss(pred, b["neighbor_target"], b["neighbor_valid"], dt)
-    return TensorDict(loss=loss_traj + loss_score + p["loss"], loss_traj=loss_traj, loss_score=loss_score,
-                      loss_pred=p["loss"], loss_pred_anchor=p["loss_anchor"], loss_pred_kin=p["loss_kin"],
-                      loss_pred_smooth=p["loss_smooth"])
+    return TensorDict(loss=loss_traj + loss_score, loss_traj=loss_traj, loss_score=loss_score)
+
+
+def predictor_losses(predictor: Predictor, b: TensorDict, dt: float) -> TensorDict:
+    """The predictor's pre-training loss terms of one batch (:func:`forsim.models.predictor.predictor_loss`)."""
+    return predictor_loss(predictor(b["features"])["trajectories"], b["neighbor_target"], b["neighbor_valid"], dt)
+
+
+def losses(planner: Planner, predictor: Predictor | None, b: TensorDict, dt: float) -> TensorDict:
+    """Both models' loss terms of one batch, ``loss`` their sum (the planner's alone if ``predictor`` is None)."""
+    out = planner_losses(planner, b)
+    if predictor is None:
+        return out
+    p = predictor_losses(predictor, b, dt)
+    out.update(loss=out["loss"] + p["loss"], loss_pred=p["loss"], loss_pred_anchor=p["loss_anchor"],
+               loss_pred_kin=p["loss_kin"], loss_pred_smooth=p["loss_smooth"])
+    return out
 
 
 # --- held-out quality ------------------------------------------------------------------------------
@@ -266,12 +279,15 @@ def evaluate_heldout(planner: Planner, predictor: Predictor, logs: TensorDict, p
 
 def train(cfg: DictConfig, logs: TensorDict, log_dir: Path | None = None, progress: bool = True) -> Pretrained:
     """Pre-train a planner and a predictor on ``logs`` (host tensors) on ``cfg.device``; deterministic for
-    ``cfg.seed`` on one kind of device (the initial weights and the sample order are drawn on the host)."""
+    ``cfg.seed`` on one kind of device (the initial weights and the sample order are drawn on the host). The planner
+    first (``budget.pretrain.epochs``), then the predictor with its own optimiser, gradient clip and epochs
+    (``budget.pretrain.predictor_epochs``, :func:`fit_predictor`): beside the planner, under one clip of both
+    gradients, it stayed within a few % of constant velocity (``python -m forsim.bench predictor``)."""
     check(stage_problems("pretrain", cfg.budget.pretrain))
     torch.manual_seed(cfg.seed)
     m, p, dt, device = cfg.model, cfg.budget.pretrain, float(cfg.env.dt), run_device(cfg)
     planner, predictor = Planner.from_cfg(m, dt=dt).to(device), Predictor.from_cfg(m, dt=dt).to(device)
-    params = list(planner.parameters()) + list(predictor.parameters())
+    params = list(planner.parameters())
     opt = torch.optim.AdamW(params, lr=float(p.get("lr", 1e-3)), weight_decay=float(p.get("weight_decay", 1e-4)))
     samples = make_samples(logs, m.horizon, p.get("radius"))
     train_pairs, val_pairs = split_by_episode(samples, logs["episode"], float(p.val_fraction), int(cfg.seed))
@@ -292,10 +308,10 @@ def train(cfg: DictConfig, logs: TensorDict, log_dir: Path | None = None, progre
     train_data, val_data = batches(logs, train_pairs, m).to(device), batches(logs, val_pairs, m).to(device)
     bar = tqdm(range(int(p.epochs)), desc="pre-training", unit="epoch", disable=not progress)
     for epoch in bar:
-        planner.train(), predictor.train()
+        planner.train()
         order = torch.randperm(len(train_pairs), generator=g, device=g.device).to(device)
         for chunk in order.split(int(p.batch_size)):
-            terms = losses(planner, predictor, train_data[chunk], dt)
+            terms = planner_losses(planner, train_data[chunk])
             opt.zero_grad(set_to_none=True)
             terms["loss"].backward()
             torch.nn.utils.clip_grad_norm_(params, float(p.get("max_grad_norm", 1.0)))
@@ -304,14 +320,14 @@ def train(cfg: DictConfig, logs: TensorDict, log_dir: Path | None = None, progre
             if logger is not None and step % 10 == 0:
                 for k, v in terms.items():
                     logger.log_scalar(f"train/{k}", v.item(), step=step)
-        val = validation_loss(planner, predictor, logs, val_pairs, m, dt, data=val_data)
+        val = validation_loss(planner, None, logs, val_pairs, m, dt, data=val_data)
         if logger is not None:
             logger.log_scalar("val/loss", val, step=step)
             logger.log_scalar("epoch", epoch, step=step)
         bar.set_postfix(val_loss=f"{val:.3f}", best=f"{min(best, val):.3f}")
         if val < best - 1e-4:
             best, bad = val, 0
-            best_state = (copy.deepcopy(planner.state_dict()), copy.deepcopy(predictor.state_dict()))
+            best_state = copy.deepcopy(planner.state_dict())
         else:
             bad += 1
             if bad >= int(p.patience):
@@ -321,17 +337,76 @@ def train(cfg: DictConfig, logs: TensorDict, log_dir: Path | None = None, progre
     if best_state is None:
         raise RuntimeError(f"pre-training diverged: the held-out loss was never finite ({val}) in {epoch + 1} "
                            "epoch(s); lower budget.pretrain.lr or check the driving logs of this env")
-    planner.load_state_dict(best_state[0]), predictor.load_state_dict(best_state[1])
+    planner.load_state_dict(best_state)
+    predictor, pred_epochs, pred_val = fit_predictor(predictor, train_data, val_data, dt, p, int(cfg.seed),
+                                                     logger=logger, progress=progress)
     metrics = evaluate_heldout(planner, predictor, logs, val_pairs, m, dt)
-    metrics.update(val_loss=best, epochs=epoch + 1, train_samples=len(train_pairs))
+    metrics.update(val_loss=best, epochs=epoch + 1, predictor_val_loss=pred_val, predictor_epochs=pred_epochs,
+                   train_samples=len(train_pairs))
     return Pretrained(planner.eval(), predictor.eval(), metrics)
+
+
+def fit_predictor(predictor: Predictor, train_data: TensorDict, val_data: TensorDict, dt: float, p,
+                  seed: int, epochs: int | None = None, patience: int | None = None, loss_fn=predictor_loss,
+                  logger: CSVLogger | None = None, progress: bool = True) -> tuple[Predictor, int, float]:
+    """Train ``predictor`` on the :func:`batches` ``train_data`` with its own AdamW (``p``: ``cfg.budget.pretrain``'s
+    ``lr``, ``weight_decay``, ``batch_size``, ``max_grad_norm``), one-cycle schedule and gradient clip, for ``epochs``
+    (default ``p.predictor_epochs``), stopping early when the held-out ``loss_fn`` (``val_data``) did not improve for
+    ``patience`` epochs (default ``p.predictor_patience``); returns it at its best epoch, the untrained one included
+    (eval mode), the epochs run and the best held-out loss."""
+    epochs = int(p.predictor_epochs if epochs is None else epochs)
+    patience = int(p.predictor_patience if patience is None else patience)
+    params = list(predictor.parameters())
+    lr, bs = float(p.get("lr", 1e-3)), int(p.batch_size)
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=float(p.get("weight_decay", 1e-4)))
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=epochs * math.ceil(len(train_data) / bs))
+    g = torch.Generator().manual_seed(seed)
+    device = module_device(predictor)
+    bad, ran = 0, 0
+
+    def held_out() -> float:
+        predictor.eval()
+        with torch.inference_mode():
+            return sum(loss_fn(predictor(b["features"])["trajectories"], b["neighbor_target"], b["neighbor_valid"],
+                               dt)["loss"].item() * len(b) for b in val_data.split(512)) / max(len(val_data), 1)
+
+    best, best_state = held_out(), copy.deepcopy(predictor.state_dict())  # untrained: constant velocity's residual 0
+    bar = tqdm(range(epochs), desc="pre-training the predictor", unit="epoch", disable=not progress)
+    for _ in bar:
+        ran += 1
+        predictor.train()
+        for chunk in torch.randperm(len(train_data), generator=g).to(device).split(bs):
+            b = train_data[chunk]
+            terms = loss_fn(predictor(b["features"])["trajectories"], b["neighbor_target"], b["neighbor_valid"], dt)
+            opt.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(params, float(p.get("max_grad_norm", 1.0)))
+            opt.step(), sched.step()
+        val = held_out()
+        if logger is not None:
+            logger.log_scalar("val/predictor_loss", val, step=ran)
+        bar.set_postfix(val_loss=f"{val:.3f}", best=f"{min(best, val):.3f}")
+        if val < best - 1e-4:
+            best, bad, best_state = val, 0, copy.deepcopy(predictor.state_dict())
+        else:
+            bad += 1
+            if bad >= patience:
+                break
+    if not math.isfinite(best):
+        raise RuntimeError(f"pre-training the predictor diverged: its held-out loss was never finite ({val}); lower "
+                           "budget.pretrain.lr or check the driving logs of this env")
+    predictor.load_state_dict(best_state)
+    return predictor.eval(), ran, best
 
 
 @torch.inference_mode()
 def validation_loss(planner, predictor, logs, pairs, cfg_model, dt, batch_size: int = 512,
                     data: TensorDict | None = None) -> float:
-    """The mean loss over ``pairs`` (``data``: their :func:`batches`, if already computed)."""
-    planner.eval(), predictor.eval()
+    """The mean loss over ``pairs`` (``data``: their :func:`batches`, if already computed); the planner's alone if
+    ``predictor`` is None."""
+    planner.eval()
+    if predictor is not None:
+        predictor.eval()
     device = module_device(planner)
     data = batches(logs, pairs, cfg_model).to(device) if data is None else data
     total = 0.0

@@ -45,6 +45,7 @@ def test_forward_pairs_are_the_registry_pairs_rift_and_forsim_first():
     assert all(label == f"{c}+{o}" for label, (c, o) in list(FORWARD_PAIRS.items())[2:])
 
 
+@pytest.mark.slow
 def test_the_predictor_bench_compares_its_variants_with_constant_velocity_on_the_same_held_out_samples(cache_dir):
     cmd = [sys.executable, "-m", "forsim.bench", "predictor", "--variants", "joint,own_clip,position", "--threads",
            "1", "budget=tiny", f"cache_dir={cache_dir}"]

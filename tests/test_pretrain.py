@@ -59,20 +59,43 @@ def test_pretraining_reduces_the_held_out_loss(tiny_cfg, tiny_logs, tiny_pretrai
     # The untrained planner already proposes its anchor trajectories exactly (its heads start at zero),
     # so the tiny budget's two epochs barely move it: train a little longer on the same tiny logs.
     cfg = compose_cfg("budget=tiny", f"cache_dir={tiny_cfg.cache_dir}", "budget.pretrain.epochs=15",
-                      "budget.pretrain.patience=15")
+                      "budget.pretrain.patience=15", "budget.pretrain.predictor_epochs=15")
     torch.manual_seed(cfg.seed)
     fresh_planner = Planner.from_cfg(cfg.model)
     fresh_predictor = Predictor.from_cfg(cfg.model)
     samples = pretrain.make_samples(tiny_logs, cfg.model.horizon)
     _, val = pretrain.split_by_episode(samples, tiny_logs["episode"], cfg.budget.pretrain.val_fraction, cfg.seed)
-    before = pretrain.validation_loss(fresh_planner, fresh_predictor, tiny_logs, val, cfg.model, 0.1)
+    before = pretrain.validation_loss(fresh_planner, None, tiny_logs, val, cfg.model, 0.1)
     fresh = pretrain.evaluate_heldout(fresh_planner, fresh_predictor, tiny_logs, val, cfg.model, 0.1)
+    # the untrained predictor on the samples train() holds out (those near the AV: budget.pretrain.radius)
+    near = pretrain.make_samples(tiny_logs, cfg.model.horizon, cfg.budget.pretrain.radius)
+    _, held = pretrain.split_by_episode(near, tiny_logs["episode"], cfg.budget.pretrain.val_fraction, cfg.seed)
+    untrained = pretrain.predictor_losses(fresh_predictor.eval(), pretrain.batches(tiny_logs, held, cfg.model),
+                                          0.1)["loss"].item()
     trained = pretrain.train(cfg, tiny_logs, progress=False)
     assert trained.metrics["val_loss"] < 0.95 * before
+    # the predictor, trained after the planner on its own, keeps its best epoch: never worse than untrained
+    assert trained.metrics["predictor_val_loss"] <= untrained + 1e-5
+    assert 1 <= trained.metrics["predictor_epochs"] <= cfg.budget.pretrain.predictor_epochs
     # Its candidates come closer to the held-out futures than the untrained anchors, and than constant velocity.
     assert trained.metrics["min_ade"] < min(0.8 * fresh["min_ade"], trained.metrics["cv_ade"])
     for key in ("min_ade", "top_ade", "cv_ade", "pred_ade", "pred_cv_ade"):
         assert tiny_pretrained.metrics[key] > 0
+
+
+def test_the_predictor_learns_what_it_is_shown(tiny_cfg, tiny_logs):
+    """fit_predictor with its own optimiser and clip: on the samples it trains on, its loss falls well below the
+    untrained predictor's (constant velocity plus a zero residual)."""
+    cfg = tiny_cfg
+    torch.manual_seed(0)
+    predictor = Predictor.from_cfg(cfg.model)
+    samples = pretrain.make_samples(tiny_logs, cfg.model.horizon, cfg.budget.pretrain.radius)
+    data = pretrain.batches(tiny_logs, samples, cfg.model)
+    untrained = pretrain.predictor_losses(predictor.eval(), data, 0.1)["loss"].item()
+    fitted, ran, best = pretrain.fit_predictor(predictor, data, data, 0.1, cfg.budget.pretrain, 0, epochs=120,
+                                               patience=120, progress=False)
+    assert ran == 120 and best < 0.85 * untrained
+    assert pretrain.predictor_losses(fitted, data, 0.1)["loss"].item() == pytest.approx(best, rel=1e-4)
 
 
 def test_held_out_split_is_by_episode(tiny_logs, tiny_cfg):

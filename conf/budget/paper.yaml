@@ -9,6 +9,8 @@ pretrain:
   epochs: 60
   batch_size: 512
   patience: 6
+  predictor_epochs: 240   # the predictor's, trained after the planner (forsim.pretrain.fit_predictor)
+  predictor_patience: 24
   val_fraction: 0.1
   lr: 1.0e-3
   radius: 60.0            # [m] only vehicles this close to the AV are samples (CBVs are)

@@ -7,6 +7,10 @@ pretrain:
   epochs: 8
   batch_size: 256
   patience: 3
+  predictor_epochs: 32    # the predictor's, trained after the planner (forsim.pretrain.fit_predictor): 4 x the
+                          # planner's; held-out ADE 0.70 of constant velocity's on env=mix (0.94 at 8, beside
+                          # the planner: python -m forsim.bench predictor; docs/reference.md)
+  predictor_patience: 12
   val_fraction: 0.1
   lr: 1.0e-3
   radius: 60.0            # [m] only vehicles this close to the AV are samples (CBVs are)

@@ -7,6 +7,8 @@ pretrain:
   epochs: 2
   batch_size: 64
   patience: 2
+  predictor_epochs: 2     # the predictor's, trained after the planner (forsim.pretrain.fit_predictor)
+  predictor_patience: 2
   val_fraction: 0.2
   lr: 1.0e-3
   radius: 60.0            # [m] only vehicles this close to the AV are samples (CBVs are)

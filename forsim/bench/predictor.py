@@ -7,19 +7,17 @@ samples and the same held-out episodes, and prints for each the held-out ADE aga
 same neighbours over the first 1, 2 and 4 s, as a ratio (below 1: the predictor is better) with its 95 % bootstrap
 interval over held-out samples, and each variant's paired difference to the first.
 
-Variants (:data:`VARIANTS`; each changes one thing of the pre-training's predictor, or a few together):
+Variants (:data:`VARIANTS`):
 
-- ``joint``: as pre-training trains it, beside the planner: one AdamW, the gradient norm clipped over both models'
-  gradients together (the planner's gradient takes most of the norm, so the predictor's steps shrink);
-- ``own_clip``: its own optimiser and gradient clip;
-- ``epochs``: ``own_clip`` for 4 x the epochs;
-- ``position``: ``own_clip`` with the anchor term on positions only (the default's anchor term averages the six
-  point features: positions, heading, velocity);
-- ``wide``: ``own_clip`` with a predictor of the planner's size (``model.d_model``, two layers);
-- ``best``: ``own_clip`` + ``epochs`` + ``position``.
-
-``joint`` re-trains the planner beside the predictor, exactly as ``python -m forsim.pretrain`` does; the other
-variants train the predictor alone.
+- ``joint``: the recipe before: trained beside the planner for ``budget.pretrain.epochs``, one AdamW and one gradient
+  norm clip over both models' gradients (the planner's takes most of the norm, so the predictor's steps shrink);
+- ``own_clip``: alone, its own optimiser and clip (:func:`forsim.pretrain.fit_predictor`), for the planner's epochs
+  and patience;
+- ``pretrain``: what pre-training does now: ``fit_predictor`` for ``budget.pretrain.predictor_epochs`` (patience
+  ``predictor_patience``);
+- ``position``: ``pretrain`` with the anchor term on positions only (the paper's anchor term averages the six point
+  features: positions, heading, velocity);
+- ``wide``: ``pretrain`` with a predictor of the planner's size (``model.d_model``, two layers).
 """
 
 from __future__ import annotations
@@ -37,11 +35,10 @@ HELP = "the predictor's held-out ADE against constant velocity's, per training v
 # name -> what differs from the config's pre-training of the predictor
 VARIANTS = {
     "joint": {"joint": True},
-    "own_clip": {},
-    "epochs": {"epochs_factor": 4},
+    "own_clip": {"planner_epochs": True},
+    "pretrain": {},
     "position": {"position_only": True},
     "wide": {"wide": True},
-    "best": {"epochs_factor": 4, "position_only": True},
 }
 HORIZONS = (1.0, 2.0, 4.0)  # [s] the ADE's horizons
 
@@ -78,46 +75,56 @@ def position_loss(pred, target, valid, dt):
 
 
 def train_variant(cfg, train_data, val_data, variant: dict, seed: int):
-    """The predictor trained under ``variant`` (:data:`VARIANTS`), its best held-out-loss epoch; and the epochs run."""
+    """The predictor trained under ``variant`` (:data:`VARIANTS`) at its best held-out epoch, and the epochs run."""
     import torch
 
-    from forsim.models.planner import Planner
     from forsim.models.predictor import Predictor, predictor_loss
-    from forsim.pretrain import losses
+    from forsim.pretrain import fit_predictor
 
     m, p, dt = cfg.model, cfg.budget.pretrain, float(cfg.env.dt)
     torch.manual_seed(seed)
-    planner = Planner.from_cfg(m, dt=dt) if variant.get("joint") else None
-    sizes = predictor_sizes(cfg, bool(variant.get("wide")))
-    predictor = Predictor(**sizes, horizon=int(m.horizon), dt=dt, history_frames=int(m.history_frames))
-    params = list(predictor.parameters()) + ([] if planner is None else list(planner.parameters()))
-    opt = torch.optim.AdamW(params, lr=float(p.get("lr", 1e-3)), weight_decay=float(p.get("weight_decay", 1e-4)))
-    epochs = int(p.epochs) * int(variant.get("epochs_factor", 1))
-    bs = int(p.batch_size)
-    steps = math.ceil(len(train_data) / bs)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=float(p.get("lr", 1e-3)), total_steps=epochs * steps)
-    loss_fn = position_loss if variant.get("position_only") else predictor_loss
+    if variant.get("joint"):
+        return train_joint(cfg, train_data, val_data, seed)
+    predictor = Predictor(**predictor_sizes(cfg, bool(variant.get("wide"))), horizon=int(m.horizon), dt=dt,
+                          history_frames=int(m.history_frames))
+    own = variant.get("planner_epochs")
+    predictor, ran, _ = fit_predictor(predictor, train_data, val_data, dt, p, seed,
+                                      epochs=int(p.epochs) if own else None, patience=int(p.patience) if own else None,
+                                      loss_fn=position_loss if variant.get("position_only") else predictor_loss,
+                                      progress=False)
+    return predictor, ran
+
+
+def train_joint(cfg, train_data, val_data, seed: int):
+    """The recipe before ``fit_predictor``: the predictor beside the planner, one AdamW and one gradient clip over
+    both, ``budget.pretrain.epochs`` (early stop on the sum of both held-out losses); the predictor and the epochs."""
+    import torch
+
+    from forsim.models.planner import Planner
+    from forsim.models.predictor import Predictor
+    from forsim.pretrain import losses
+
+    m, p, dt = cfg.model, cfg.budget.pretrain, float(cfg.env.dt)
+    planner, predictor = Planner.from_cfg(m, dt=dt), Predictor.from_cfg(m, dt=dt)
+    params = list(planner.parameters()) + list(predictor.parameters())
+    lr, bs = float(p.get("lr", 1e-3)), int(p.batch_size)
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=float(p.get("weight_decay", 1e-4)))
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr,
+                                                total_steps=int(p.epochs) * math.ceil(len(train_data) / bs))
     g = torch.Generator().manual_seed(seed)
     best, best_state, bad, ran = math.inf, None, 0, 0
-    for _ in range(epochs):
+    for _ in range(int(p.epochs)):
         ran += 1
-        predictor.train()
+        planner.train(), predictor.train()
         for chunk in torch.randperm(len(train_data), generator=g).split(bs):
-            b = train_data[chunk]
-            if planner is not None:
-                loss = losses(planner, predictor, b, dt)["loss"]
-            else:
-                loss = loss_fn(predictor(b["features"])["trajectories"], b["neighbor_target"], b["neighbor_valid"],
-                               dt)["loss"]
+            loss = losses(planner, predictor, train_data[chunk], dt)["loss"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, float(p.get("max_grad_norm", 1.0)))
             opt.step(), sched.step()
-        predictor.eval()
-        with torch.no_grad():
-            val = sum(predictor_loss(predictor(b["features"])["trajectories"], b["neighbor_target"],
-                                     b["neighbor_valid"], dt)["loss_anchor"].item() * len(b)
-                      for b in val_data.split(512)) / len(val_data)
+        planner.eval(), predictor.eval()
+        with torch.inference_mode():
+            val = sum(losses(planner, predictor, b, dt)["loss"].item() * len(b) for b in val_data.split(512))
         if val < best - 1e-4:
             best, bad, best_state = val, 0, copy.deepcopy(predictor.state_dict())
         else:
