@@ -375,7 +375,7 @@ def fit_predictor(predictor: Predictor, train_data: TensorDict, val_data: Tensor
     for _ in bar:
         ran += 1
         predictor.train()
-        for chunk in torch.randperm(len(train_data), generator=g).to(device).split(bs):
+        for chunk in torch.randperm(len(train_data), generator=g, device=g.device).to(device).split(bs):
             b = train_data[chunk]
             terms = loss_fn(predictor(b["features"])["trajectories"], b["neighbor_target"], b["neighbor_valid"], dt)
             opt.zero_grad(set_to_none=True)

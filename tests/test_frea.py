@@ -370,7 +370,9 @@ def test_tiny_frea_runs_end_to_end_and_writes_every_metric(cache_dir, tmp_path, 
     assert is_complete(tmp_path, metric_keys(), IDENTITY)[0]
     assert metrics[["CPK", "ORR", "RP", "R"]].notna().all(axis=None)  # 2D-TTC may be NaN in one short episode
     assert metrics.algo[0] == "frea" and metrics.experiment[0] == "frea"
-    assert row_of("I", metrics.iloc[0].to_dict()).key == "frea"
+    # read as the tables read it: an empty cell (v_max: the lane's bound) is None
+    identity = {k: None if pd.isna(v) else v for k, v in metrics.iloc[0].to_dict().items()}
+    assert row_of("I", identity).key == "frea"
     assert out["episodes"] == eval_episodes(cfg) == cfg.budget.eval.episodes == 2  # the default world: torch (tiny: 2)
     scalars = tmp_path / "finetune" / "scalars"
     for name in ("frea/reward_mean", "frea/unsafe_ratio", "loss_objective", "loss_critic", "loss_entropy"):
