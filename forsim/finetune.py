@@ -232,10 +232,10 @@ class FineTuner(Checkpointed):
         self.old_planner.load_state_dict(self.planner.state_dict())
         if self.continuous and iteration > 0:  # the episodes of the last iteration (or of the checkpoint) go on
             self.env.carry_on()
-            last = collection_seed(self.cfg, 0) + int(self.cfg.budget.finetune.iterations) * SEEDS_PER_ITERATION
-            if self.env._next_seed > last:
-                raise RuntimeError(f"collection=continuous started more than {last - collection_seed(self.cfg, 0)} "
-                                   "episodes, beyond the run's collection seeds: use collection=fresh")
+            available = int(self.cfg.budget.finetune.iterations) * SEEDS_PER_ITERATION
+            if self.env.next_seed > collection_seed(self.cfg, 0) + available:
+                raise RuntimeError(f"collection=continuous started more than {available} episodes, beyond the run's "
+                                   "collection seeds: use collection=fresh")
         else:
             self.env.set_seed(collection_seed(self.cfg, iteration))
         steps = int(self.cfg.budget.finetune.steps_per_iteration)

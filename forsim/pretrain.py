@@ -217,9 +217,10 @@ def planner_losses(planner: Planner, b: TensorDict) -> TensorDict:
     return TensorDict(loss=loss_traj + loss_score, loss_traj=loss_traj, loss_score=loss_score)
 
 
-def predictor_losses(predictor: Predictor, b: TensorDict, dt: float) -> TensorDict:
-    """The predictor's pre-training loss terms of one batch (:func:`forsim.models.predictor.predictor_loss`)."""
-    return predictor_loss(predictor(b["features"])["trajectories"], b["neighbor_target"], b["neighbor_valid"], dt)
+def predictor_losses(predictor: Predictor, b: TensorDict, dt: float, loss_fn=predictor_loss) -> TensorDict:
+    """The predictor's pre-training loss terms of one batch (``loss_fn``: :func:`forsim.models.predictor.predictor_loss`
+    or one of its signature)."""
+    return loss_fn(predictor(b["features"])["trajectories"], b["neighbor_target"], b["neighbor_valid"], dt)
 
 
 def losses(planner: Planner, predictor: Predictor | None, b: TensorDict, dt: float) -> TensorDict:
@@ -367,8 +368,8 @@ def fit_predictor(predictor: Predictor, train_data: TensorDict, val_data: Tensor
     def held_out() -> float:
         predictor.eval()
         with torch.inference_mode():
-            return sum(loss_fn(predictor(b["features"])["trajectories"], b["neighbor_target"], b["neighbor_valid"],
-                               dt)["loss"].item() * len(b) for b in val_data.split(512)) / max(len(val_data), 1)
+            return sum(predictor_losses(predictor, b, dt, loss_fn)["loss"].item() * len(b)
+                       for b in val_data.split(512)) / max(len(val_data), 1)
 
     best, best_state = held_out(), copy.deepcopy(predictor.state_dict())  # untrained: constant velocity's residual 0
     bar = tqdm(range(epochs), desc="pre-training the predictor", unit="epoch", disable=not progress)
@@ -376,8 +377,7 @@ def fit_predictor(predictor: Predictor, train_data: TensorDict, val_data: Tensor
         ran += 1
         predictor.train()
         for chunk in torch.randperm(len(train_data), generator=g, device=g.device).to(device).split(bs):
-            b = train_data[chunk]
-            terms = loss_fn(predictor(b["features"])["trajectories"], b["neighbor_target"], b["neighbor_valid"], dt)
+            terms = predictor_losses(predictor, train_data[chunk], dt, loss_fn)
             opt.zero_grad(set_to_none=True)
             terms["loss"].backward()
             torch.nn.utils.clip_grad_norm_(params, float(p.get("max_grad_norm", 1.0)))
@@ -393,7 +393,7 @@ def fit_predictor(predictor: Predictor, train_data: TensorDict, val_data: Tensor
             if bad >= patience:
                 break
     if not math.isfinite(best):
-        raise RuntimeError(f"pre-training the predictor diverged: its held-out loss was never finite ({val}); lower "
+        raise RuntimeError(f"pre-training the predictor diverged: its held-out loss was never finite ({best}); lower "
                            "budget.pretrain.lr or check the driving logs of this env")
     predictor.load_state_dict(best_state)
     return predictor.eval(), ran, best

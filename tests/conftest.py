@@ -94,3 +94,23 @@ def tiny_pretrained(tiny_cfg, tiny_logs):
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
     return load_or_pretrain(tiny_cfg, tiny_logs, progress=False)
+
+
+def stepped_batched_env(batch: int = 3, seed: int = 5, steps: int = 3):
+    """A tiny batched world (``budget=tiny world=torch``) of ``batch`` worlds from ``seed``, stepped ``steps`` decision
+    steps by an untrained greedy policy (seeded): ``(cfg, policy, env, td)``, ``td`` the observation after them."""
+    from torchrl.envs.utils import step_mdp
+
+    from forsim.config import compose
+    from forsim.envs.batched import make_batched_env
+    from forsim.models.planner import Planner
+    from forsim.policy import TrafficPolicy
+
+    cfg = compose(["budget=tiny", "world=torch"])
+    torch.manual_seed(0)
+    policy = TrafficPolicy(Planner.from_cfg(cfg.model, dt=cfg.env.dt).eval(), cfg.model)
+    env = make_batched_env(cfg, batch=batch, seed=seed)
+    td = env.reset()
+    for _ in range(steps):
+        td = step_mdp(env.step(policy(td)))
+    return cfg, policy, env, td

@@ -32,6 +32,7 @@ from forsim.rollout.center import PerfectTracking
 from forsim.rollout.others import ConstantAction
 from forsim.scene import AgentFeature as AF
 
+from .conftest import stepped_batched_env
 from .test_rollout import DT, T, make_sim, road_scene, straight_candidates
 
 # --- Stage A on a hand-made state ------------------------------------------------------------------------------
@@ -185,17 +186,7 @@ def test_shifted_plan_is_what_tracking_asks_of_the_pid_later():
 
 
 def test_a_cloned_world_steps_bit_identically_to_its_original():
-    from forsim.envs.batched import make_batched_env
-    from forsim.models.planner import Planner
-    from forsim.policy import TrafficPolicy
-
-    cfg = compose(["budget=tiny", "world=torch"])
-    torch.manual_seed(0)
-    policy = TrafficPolicy(Planner.from_cfg(cfg.model, dt=cfg.env.dt).eval(), cfg.model)
-    env = make_batched_env(cfg, batch=3, seed=5)
-    td = env.reset()
-    for _ in range(3):
-        td = step_mdp(env.step(policy(td)))
+    _, policy, env, td = stepped_batched_env(batch=3, seed=5, steps=3)
     index = [2, 0, 2]
     copies = env.clone(index)
     with pytest.raises(IndexError, match="world indices"):

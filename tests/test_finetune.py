@@ -14,7 +14,7 @@ from forsim.finetune import FineTuner, NonFiniteLossError, real_futures
 from forsim.run import run
 from forsim.scene import MAX_BRANCHES, Scene
 
-from .conftest import compose_cfg, fine_tuning_algos
+from .conftest import compose_cfg, fine_tuning_algos, stepped_batched_env
 
 ALGOS = fine_tuning_algos()  # conf/algo's choices that fine-tune with a loss
 
@@ -58,20 +58,10 @@ def test_running_episodes_survive_a_checkpoint_and_a_new_collector_bit_for_bit(t
     """collection=continuous: a new Collector's reset goes on with the episodes (once), and an env of the same
     config loaded with the saved episodes steps on as the original does."""
     from torchrl.collectors import Collector
-    from torchrl.envs.utils import step_mdp
 
-    from forsim.config import compose
     from forsim.envs.batched import make_batched_env
-    from forsim.models.planner import Planner
-    from forsim.policy import TrafficPolicy
 
-    cfg = compose(["budget=tiny", "world=torch"])
-    torch.manual_seed(0)
-    policy = TrafficPolicy(Planner.from_cfg(cfg.model, dt=cfg.env.dt).eval(), cfg.model)
-    env = make_batched_env(cfg, batch=3, seed=5)
-    td = env.reset()
-    for _ in range(3):
-        td = step_mdp(env.step(policy(td)))
+    cfg, policy, env, td = stepped_batched_env(batch=3, seed=5, steps=3)
     time = env.world.time.clone()
     assert (time > 0).all()
     torch.save(env.episodes_state(), tmp_path / "episodes.pt")

@@ -275,21 +275,28 @@ class BatchedTrafficEnv(EnvBase):
         root = None if tensordict is None else tensordict.get("_reset", None)
         if self._carry_on and root is None:  # carry_on(): a new collector goes on with the running episodes
             self._carry_on = False
-            out = self._last.clone()
-            for key in ("done", "terminated", "truncated", (GROUP, "done"), (GROUP, "terminated"),
-                        (GROUP, "truncated")):
-                out.get(key).zero_()
-            return out
+            return self._going_on(episodes_too=True)
         if self._last is not None and tensordict is not None and (root is None or not bool(root.any())):
-            out = self._last.clone()  # only freed CBV slots: the episodes go on
-            for key in ("done", "terminated", "truncated"):
-                out.get((GROUP, key)).zero_()
-            return out
+            return self._going_on(episodes_too=False)  # only freed CBV slots: the episodes go on
         worlds = list(range(self.E)) if root is None or self._last is None \
             else root.reshape(-1).nonzero()[:, 0].tolist()
         seeds = list(range(self._next_seed, self._next_seed + len(worlds)))
         self._next_seed += len(worlds)
         return self.start(worlds, seeds)
+
+    def _going_on(self, episodes_too: bool) -> TensorDictBase:
+        """The last observation with the CBV slots' done flags cleared (and the episodes' with ``episodes_too``): a
+        reset that starts no episode."""
+        out = self._last.clone()
+        keys = [(GROUP, k) for k in ("done", "terminated", "truncated")]
+        for key in keys + (["done", "terminated", "truncated"] if episodes_too else []):
+            out.get(key).zero_()
+        return out
+
+    @property
+    def next_seed(self) -> int:
+        """The highway-env seed the next episode this env starts will take."""
+        return self._next_seed
 
     def start(self, worlds: Sequence[int], seeds: Sequence[int]) -> TensorDictBase:
         """Start new episodes in ``worlds`` on highway-env seeds ``seeds``; returns every world's observation
