@@ -20,7 +20,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from forsim.envs.torch_world import TorchWorld, check_covered, import_highway_env, import_vehicles
 from forsim.envs.world import World
 from forsim.sim import traffic as T
-from forsim.sim.road import from_network, lane_frame, network_arrays, network_keys, on_lane
+from forsim.sim.road import from_network, lane_frame, network_keys, on_lane
 from tests.conftest import compose_cfg
 
 F64 = torch.float64
@@ -192,14 +192,10 @@ def test_scene_export_is_world_scene_on_the_same_state():
 
 
 def test_uncovered_scenarios_are_refused_naming_the_fix():
-    for scenario in ("roundabout", "intersection"):
-        with pytest.raises(ValueError, match="world=highway_env"):
-            check_covered(scenario)
-    check_covered("highway")
-    check_covered("merge")
-    roundabout = World(compose_cfg("env=roundabout").env, seed=0)
-    with pytest.raises(ValueError, match="CircularLane"):
-        network_arrays(roundabout.road.network)
+    with pytest.raises(ValueError, match="world=highway_env"):
+        check_covered("intersection")
+    for scenario in ("highway", "merge", "roundabout"):
+        check_covered(scenario)
 
 
 def test_sine_lane_geometry_is_highway_envs():
@@ -333,15 +329,17 @@ def _batched_env(overrides: tuple[str, ...], batch: int, **kwargs):
 
 
 @pytest.mark.slow
-def test_batched_env_passes_torchrl_checks_and_is_traffic_env_world_by_world():
-    """BatchedTrafficEnv on seed s, world 0, gives TrafficEnv's observations, CBV slots, rewards and dones on s."""
+@pytest.mark.parametrize("env", ["highway", "roundabout"])
+def test_batched_env_passes_torchrl_checks_and_is_traffic_env_world_by_world(env: str):
+    """BatchedTrafficEnv on seed s, world 0, gives TrafficEnv's observations, CBV slots, rewards and dones on s (on
+    the roundabout: CBVs chosen by conflicts along the routes)."""
     from torchrl.envs.utils import check_env_specs, step_mdp
 
     from forsim.envs.highway import constant_velocity_action, make_env
 
-    cfg = compose_cfg()
+    cfg = compose_cfg(f"env={env}", "world=highway_env")
     horizon = int(cfg.model.horizon)
-    batched = _batched_env((), 2, seed=7)
+    batched = _batched_env((f"env={env}",), 2, seed=7)
     check_env_specs(batched)
     batched.set_seed(7)  # the check played episodes: start again from seed 7
     single = make_env(cfg, seed=7)
@@ -383,7 +381,7 @@ def test_batched_evaluation_logs_what_highway_env_evaluation_logs():
 def test_world_torch_with_a_scenario_it_does_not_model_is_a_config_error():
     from forsim.config import ConfigError, validate
 
-    for env in ("roundabout", "mix"):
+    for env in ("intersection", "mix"):
         with pytest.raises(ConfigError, match="use world=highway_env"):
             validate(compose_cfg("world=torch", f"env={env}"))
     with pytest.raises(ConfigError, match="world.batch"):
@@ -446,7 +444,8 @@ def test_torchrl_collector_collects_from_every_world_at_once():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("env", "demos"), [("highway", "matched"), ("highway", "human"), ("merge", "human")])
+@pytest.mark.parametrize(("env", "demos"), [("highway", "matched"), ("highway", "human"), ("merge", "human"),
+                                           ("roundabout", "matched"), ("roundabout", "human")])
 def test_driving_logs_built_on_the_batched_world_are_highway_envs(env: str, demos: str):
     """The driving logs on world=torch: 3 episodes played 2 at a time give build_demos' logs (float64 world), for the
     world's own drivers and for demos=human's drawn roads (highway: 2-5 lanes, 10-40 vehicles; merge: 1 or 3 lanes,

@@ -4,8 +4,8 @@ The same keys and semantics as :class:`forsim.envs.highway.TrafficEnv` (its modu
 world dim: ``"scene"`` a Scene with batch ``[E]``, ``("agents", ...)`` ``[E, n]``, the episode's
 ``"done" | "terminated" | "truncated"`` ``[E, 1]``. The world is :class:`forsim.envs.torch_world.TorchWorld`
 (highway-env's IDM + MOBIL in batched torch); CBV selection is :class:`BatchedCBVSelector` (the rules of
-:mod:`forsim.envs.cbv` on straight roads, over every world at once); the CBVs track their plans with the
-same batched PID (``cbv_control="policy"``), or take the action ``("agents", "action") [E, n, 2]``
+:mod:`forsim.envs.cbv` over every world at once; at junctions, along the vehicles' routes); the CBVs track their
+plans with the same batched PID (``cbv_control="policy"``), or take the action ``("agents", "action") [E, n, 2]``
 (acceleration [m/s^2], steering [rad]), clipped to ``control_limits`` and held for the decision step
 (``cbv_control="direct"``, ``TrafficEnv``'s).
 
@@ -26,9 +26,9 @@ from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from forsim.checks import check
-from forsim.envs.cbv import FREE
+from forsim.envs.cbv import CONFLICT_RADIUS, FREE, MIN_PATH_SPEED
 from forsim.envs.checks import env_problems, torch_world_problems
-from forsim.envs.highway import GROUP, dones, scene_spec
+from forsim.envs.highway import GROUP, PATH_STEP, dones, scene_spec
 from forsim.envs.torch_world import TorchWorld
 from forsim.plain import to_plain
 from forsim.reward import RewardModel, transition_reward
@@ -41,9 +41,9 @@ BATCHED_CONTROLS = ("policy", "idm", "direct")
 
 
 class BatchedCBVSelector:
-    """:class:`forsim.envs.cbv.CBVSelector` over ``E`` worlds at once, on straight roads (no route paths):
-    ``slots [E, n]`` vehicle slots held, ``FREE`` where empty. Eligibility, criticality score, release and
-    fill order are those of :mod:`forsim.envs.cbv` (its module docstring)."""
+    """:class:`forsim.envs.cbv.CBVSelector` over ``E`` worlds at once: ``slots [E, n]`` vehicle slots held, ``FREE``
+    where empty. Eligibility, criticality score (at junctions: the paths' conflicts and closest approach), release
+    and fill order are those of :mod:`forsim.envs.cbv` (its module docstring)."""
 
     def __init__(self, batch: int, n_cbv: int, radius: float, release_radius: float, lane_width: float = 4.0,
                  horizon: float = 5.0, dist_scale: float = 10.0, time_scale: float = 2.0, device="cpu"):
@@ -66,23 +66,34 @@ class BatchedCBVSelector:
         return freed
 
     def fill(self, xy: torch.Tensor, vel: torch.Tensor, ref_yaw: torch.Tensor, available: torch.Tensor,
-             skip: torch.Tensor) -> torch.Tensor:
+             skip: torch.Tensor, paths: torch.Tensor | None = None, path_step: float = PATH_STEP) -> torch.Tensor:
         """Give the free slots (but ``skip [E, n]``) to the most critical eligible vehicles not yet held, lowest
         free slot first. ``xy, vel [E, N, 2]``; ``ref_yaw [E]`` the heading of the AV's lane; ``available [E, N]``
-        (background, not crashed, on the road). Returns ``slots``."""
+        (background, not crashed, on the road); at junctions ``paths [E, N, K, 2]`` every vehicle's path along its
+        route (the AV's first), points ``path_step`` [s] apart (``TorchWorld.route_paths``). Returns ``slots``."""
         E, N = available.shape
         rel, rel_vel = xy - xy[:, :1], vel - vel[:, :1]
         c, s = torch.cos(ref_yaw)[:, None], torch.sin(ref_yaw)[:, None]
         lon, lat = rel[..., 0] * c + rel[..., 1] * s, -rel[..., 0] * s + rel[..., 1] * c
         same = lat.abs() < 0.5 * self.lane_width
         adjacent = ~same & (lat.abs() < 1.5 * self.lane_width)
-        ok = available & (torch.hypot(lon, lat) <= self.radius) & ((same & (lon > 0)) | adjacent)
+        near = torch.hypot(lon, lat) <= self.radius
+        ok = available & near & ((same & (lon > 0)) | adjacent)
+        if paths is not None:  # CBVSelector.fill's junction rule: routes that meet, not from behind in the AV's lane
+            av_path = paths[:, :1]  # [E, 1, K, 2]
+            meet = (paths[:, :, :, None] - av_path[:, :, None]).norm(dim=-1).amin((2, 3)) < CONFLICT_RADIUS
+            ok |= available & near & ~(same & (lon <= 0)) & meet
         held = torch.zeros(E, N + 1, dtype=torch.bool, device=ok.device)
         held.scatter_(1, torch.where(self.slots >= 0, self.slots, N), True)
         ok &= ~held[:, :N]
-        vv = (rel_vel * rel_vel).sum(-1)
-        t_ca = (-(rel * rel_vel).sum(-1) / vv.clamp(min=1e-9)).clamp(0.0, self.horizon)
-        d_ca = (rel + rel_vel * t_ca[..., None]).norm(dim=-1)
+        if paths is None:
+            vv = (rel_vel * rel_vel).sum(-1)
+            t_ca = (-(rel * rel_vel).sum(-1) / vv.clamp(min=1e-9)).clamp(0.0, self.horizon)
+            d_ca = (rel + rel_vel * t_ca[..., None]).norm(dim=-1)
+        else:  # path_criticality: the closest approach along the paths, and its time
+            gap = (paths - av_path).norm(dim=-1)  # [E, N, K]
+            d_ca, k = gap.min(-1)
+            t_ca = k.to(gap.dtype) * path_step
         score = torch.where(ok, torch.exp(-d_ca / self.dist_scale - t_ca / self.time_scale), -1.0)
         ranked = torch.sort(-score.double(), dim=1, stable=True).indices  # most critical first
         n_ok = ok.sum(1, keepdim=True)
@@ -127,8 +138,8 @@ def make_closed_loop_env(cfg, batch: int, **kwargs):
 class BatchedTrafficEnv(EnvBase):
     """``E`` worlds with PID-tracked or directly driven CBVs (module docstring). Args: those of ``TrafficEnv``
     (``cfg.env``'s keys, ``horizon``, ``reward``, ``seed``, ``pid``, ``cbv_control``, ``control_limits``) and
-    ``batch`` E, ``device``, ``dtype`` (the world's precision). Junction scenarios and ``env=mix`` are refused
-    (``forsim.envs.torch_world.COVERED``)."""
+    ``batch`` E, ``device``, ``dtype`` (the world's precision). The scenarios outside
+    ``forsim.envs.coverage.COVERED`` (the intersection) and ``env=mix`` are refused."""
 
     def __init__(self, *, scene: Mapping, highway: Mapping | None = None, reward: RewardModel, batch: int = 16,
                  scenario: str = "highway", dt: float = 0.1, decision_period: float = 0.5,
@@ -147,7 +158,7 @@ class BatchedTrafficEnv(EnvBase):
                              "use world=highway_env for it")
         if cbv_control not in BATCHED_CONTROLS:
             raise ValueError(f"cbv_control={cbv_control!r}: one of {BATCHED_CONTROLS}")
-        self.cbv_control, self.name = cbv_control, name or scenario
+        self.cbv_control, self.name, self.cbv_routes = cbv_control, name or scenario, bool(cbv_routes)
         self.control_limits = torch.tensor([float(x) for x in control_limits], dtype=dtype, device=device)
         env_cfg = {"name": self.name, "scenario": scenario, "dt": dt, "decision_period": decision_period,
                    "duration": duration, "highway": to_plain(highway or {}), "scene": to_plain(scene)}
@@ -390,7 +401,8 @@ class BatchedTrafficEnv(EnvBase):
         available = t.alive & ~t.crashed & on_road
         available[:, 0] = False
         skip = freed if worlds is None else freed | ~worlds[:, None]
-        slots = self.selector.fill(xy, vel, ref_yaw, available, skip)
+        paths = self.world.route_paths(self.selector.horizon, PATH_STEP, MIN_PATH_SPEED) if self.cbv_routes else None
+        slots = self.selector.fill(xy, vel, ref_yaw, available, skip, paths)
         self._ctrl = self.pid.reset(self._ctrl, slots != before)  # a new vehicle in a slot: a fresh controller
         return freed
 

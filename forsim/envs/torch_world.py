@@ -18,14 +18,22 @@ Covered scenarios (:data:`COVERED`), each with its road and its spawning:
   parallel acceleration lane, all ``forbidden``) and the ``Obstacle`` at the acceleration lane's end.
   :func:`spawn_merge` replays ``MergeGenericEnv._make_vehicles``: the AV on the rightmost highway lane at 30 m,
   ``vehicles_count`` tries of 10 draws each for the others (15 m apart per lane), the merging vehicle on the ramp.
+- ``roundabout`` (highway-env's ``roundabout-generic-v0``): ``RoundaboutGenericEnv._make_road``'s ring of
+  ``roundabout_lanes`` ``CircularLane`` lanes in eight arcs, four straight access roads joined to it by
+  ``SineLane``s in and out. :func:`spawn_roundabout` replays ``_make_vehicles``: the AV on the south access road
+  routed to the north exit, ``vehicles_count`` tries of 10 draws each for the others, each routed to an exit drawn
+  at random. Every vehicle follows its route (``Traffic.route``: ``next_lane`` with a route, and MOBIL's rule on a
+  route's planned lane, :mod:`forsim.sim.traffic`); a CBV handed back plans its route again
+  (:meth:`TorchWorld._plan_again`); the Scene exports the route lanes and branches as ``World``'s, and the CBV
+  selection reads the route paths (:meth:`TorchWorld.route_paths`).
 
 Both replay highway-env's draws with the same random generator highway-env seeds in ``reset(seed)``
 (``gymnasium.utils.seeding.np_random``), draw for draw, so the same seed gives the same initial state as
 highway-env's (tested). The roads are built by highway-env's own road code once per road configuration
 (:func:`scenario_road`) and read into tensors (:func:`forsim.sim.road.network_arrays`). Draws are per episode on
-the host (a few hundred numbers); the frames run on ``device``. The roundabout's and the intersection's arcs
-(``CircularLane``) and their priorities and routes stay with highway-env: ``world=torch`` with those is a config
-error (:func:`check_covered`).
+the host (a few hundred numbers); the frames run on ``device``. The intersection (its ``RegulatedRoad`` priorities, its spawning
+and removal between decisions) stays with highway-env: ``world=torch`` with it is a config error
+(:func:`check_covered`).
 
 Vehicle slot ``n`` of a world is the vehicle's id (0 is the AV, then highway-env's ``road.vehicles`` order),
 as ``World``'s ids. The Scene export follows ``World.scene`` field by field (agent choice and order, history,
@@ -74,7 +82,16 @@ from forsim.sim.road import (
     road_from_arrays,
     take_lanes,
 )
-from forsim.sim.traffic import DEFAULT_DRIVER, DELTA_RANGE, DRIVER_FIELDS, Traffic, advance, decide
+from forsim.sim.traffic import (
+    DEFAULT_DRIVER,
+    DELTA_RANGE,
+    DRIVER_FIELDS,
+    Traffic,
+    advance,
+    decide,
+    next_on_route,
+    route_entry,
+)
 
 DTYPES = dict(zip(DTYPE_NAMES, (torch.float32, torch.float64), strict=True))  # world.dtype
 DTYPE_NAME = {dtype: name for name, dtype in DTYPES.items()}
@@ -91,17 +108,37 @@ MERGE_SAFE_DISTANCE = 15.0  # [m] "safe distance to spawn vehicles from each oth
 MERGE_TRIES = 10  # draws of (lane, position) per vehicle before it is given up
 MERGE_SPEED, MERGE_SPEED_SPREAD = 30.0, 2.0  # [m/s] the others: 30 + uniform(-2, 2)
 MERGER_LON_AHEAD, MERGER_SPEED, MERGER_TARGET_SPEED = 30.0, 20.0, 30.0  # [m, m/s, m/s] the vehicle on the ramp
+# RoundaboutGenericEnv._make_vehicles
+ROUNDABOUT_EGO_LANE = ("ser", "ses", 0)  # the south access road
+ROUNDABOUT_EGO_BEFORE_END = 2.5  # [m] the AV starts this far before the access road's end
+ROUNDABOUT_EGO_SPEED = 8.0  # [m/s]
+ROUNDABOUT_EGO_DESTINATION = "nxs"  # plan_route_to("nxs"): through the ring to the north exit
+ROUNDABOUT_TARGET_SPEEDS = (0.0, 8.0, 16.0)  # [m/s] RoundaboutEnv's DiscreteMetaAction target_speeds (the AV's)
+ROUNDABOUT_SPAWN_ROADS = (("we", "sx"), ("sx", "se"), ("ee", "nx"), ("nx", "ne"), ("eer", "ees"), ("ner", "nes"),
+                          ("wer", "wes"))
+ROUNDABOUT_DESTINATIONS = ("exr", "sxr", "nxr", "wxr")
+ROUNDABOUT_SAFE_DISTANCE = 7.0  # [m] between spawned vehicles
+ROUNDABOUT_TRIES = 10  # draws of (road, lane, position) per vehicle before it is given up
+ROUNDABOUT_SPEED, ROUNDABOUT_SPEED_SPREAD = 14.0, 2.0  # [m/s] the others: 14 + 2 N(0, 1)
+ROUTE_EDGES = 12  # R: the roads of a planned route kept per vehicle (the roundabout's longest has 8)
 
 
-def check_covered(scenario: str) -> None:
+def check_covered(scenario: str, covered: Sequence[str] = COVERED) -> None:
     """Raise ``ValueError`` naming the fix when the batched world does not model ``scenario``."""
-    if scenario not in COVERED:
-        raise ValueError(f"world=torch models the scenarios {list(COVERED)}, not env={scenario!r} (its lanes or "
+    if scenario not in covered:
+        raise ValueError(f"world=torch models the scenarios {list(covered)}, not env={scenario!r} (its lanes or "
                          f"junction rules stay with highway-env): use world=highway_env for it")
 
 
 def _config_key(config: Mapping) -> tuple:
     return tuple(sorted((k, v) for k, v in config.items() if isinstance(v, (int, float, str, bool, type(None)))))
+
+
+def roundabout_config(config: Mapping) -> dict:
+    """``RoundaboutGenericEnv``'s configuration with ``config``'s keys over its defaults (radius, lanes)."""
+    from highway_env.envs.roundabout_env import RoundaboutGenericEnv
+
+    return {**RoundaboutGenericEnv.default_config(), **config}
 
 
 def merge_config(config: Mapping) -> dict:
@@ -119,10 +156,15 @@ def _scenario_road(scenario: str, key: tuple) -> tuple[Any, list]:
     if scenario == "highway":  # HighwayEnv._create_road
         return RoadNetwork.straight_road_network(int(config["lanes_count"]), speed_limit=SPEED_LIMIT), []
     from highway_env.envs.merge_env import MergeGenericEnv
+    from highway_env.envs.roundabout_env import RoundaboutGenericEnv
 
-    # MergeGenericEnv._make_road reads only the config and the generator (which it draws nothing from)
-    env = types.SimpleNamespace(config=merge_config(config), np_random=np.random.default_rng(0))
-    MergeGenericEnv._make_road(env)
+    # _make_road reads only the config and the generator (which it draws nothing from)
+    if scenario == "roundabout":
+        env = types.SimpleNamespace(config=roundabout_config(config), np_random=np.random.default_rng(0))
+        RoundaboutGenericEnv._make_road(env)
+    else:
+        env = types.SimpleNamespace(config=merge_config(config), np_random=np.random.default_rng(0))
+        MergeGenericEnv._make_road(env)
     return env.road.network, list(env.road.objects)
 
 
@@ -145,23 +187,46 @@ def road_arrays(scenario: str, config: Mapping, slots: int | None = None,
     return _road_arrays(scenario, _config_key(config), slots, points)
 
 
-def mdp_target_speed(speed: float) -> float:
-    """``MDPVehicle``'s target speed for a start speed: the nearest of ``MDP_TARGET_SPEEDS`` (``speed_to_index``)."""
-    speeds = np.array(MDP_TARGET_SPEEDS)
+@functools.lru_cache(maxsize=256)
+def _scene_topology(scenario: str, key: tuple, slots: int) -> dict[str, np.ndarray]:
+    """The lane topology the Scene exports, computed by ``World``'s lane map itself (``_LaneMap._successor`` and
+    ``_branches``, one implementation): ``successor [slots]`` (no U-turn successors) and ``branches [slots,
+    MAX_BRANCHES]`` (the other ways on), padded with -1."""
+    from forsim.envs.world import _LaneMap
+    from forsim.sim.road import network_keys
+
+    network, _ = _scenario_road(scenario, key)
+    keys = network_keys(network)
+    index = {k: j for j, k in enumerate(keys)}
+    successor = np.full(slots, -1, dtype=np.int64)
+    branches = np.full((slots, MAX_BRANCHES), -1, dtype=np.int64)
+    for j, k in enumerate(keys):
+        successor[j] = _LaneMap._successor(network, k, index)
+        branches[j] = _LaneMap._branches(network, k, index, int(successor[j]))
+    return {"successor": successor, "branches": branches}
+
+
+def mdp_target_speed(speed: float, target_speeds: Sequence[float] = MDP_TARGET_SPEEDS) -> float:
+    """``MDPVehicle``'s target speed for a start speed: the nearest of ``target_speeds`` (``speed_to_index``)."""
+    speeds = np.array(target_speeds)
     x = (speed - speeds[0]) / (speeds[-1] - speeds[0])
     return float(speeds[int(np.clip(np.round(x * (len(speeds) - 1)), 0, len(speeds) - 1))])
 
 
-def _empty_spawn(capacity: int) -> dict[str, np.ndarray]:
+def _empty_spawn(capacity: int, route_length: int = 0) -> dict[str, np.ndarray]:
     out = {k: np.zeros(capacity) for k in ("x", "y", "yaw", "speed", "target_speed", "timer")}
     out["delta"] = np.full(capacity, DEFAULT_DRIVER["delta"])
     out["alive"] = np.zeros(capacity, bool)
+    out["route"] = np.full((capacity, route_length), -1, dtype=np.int64)
+    out["route_lane"] = np.full(capacity, -1, dtype=np.int64)
     return out
 
 
-def _place(out: dict[str, np.ndarray], n: int, xy, speed: float, target_speed: float) -> None:
-    """Vehicle ``n`` at ``xy`` with heading 0 (``Vehicle.__init__``), its MOBIL timer seeded as ``IDMVehicle``'s."""
+def _place(out: dict[str, np.ndarray], n: int, xy, speed: float, target_speed: float, yaw: float = 0.0) -> None:
+    """Vehicle ``n`` at ``xy`` with heading ``yaw`` (``Vehicle.__init__``'s 0 unless made on a lane), its MOBIL
+    timer seeded as ``IDMVehicle``'s."""
     out["x"][n], out["y"][n], out["speed"][n], out["target_speed"][n] = xy[0], xy[1], speed, target_speed
+    out["yaw"][n] = yaw
     out["timer"][n] = ((xy[0] + xy[1]) * np.pi) % LANE_CHANGE_DELAY
     out["alive"][n] = True
 
@@ -233,8 +298,101 @@ def spawn_merge(seed: int, config: Mapping, capacity: int) -> dict[str, np.ndarr
     return out
 
 
-SPAWN = {"highway": spawn_highway, "merge": spawn_merge}  # scenario -> its spawning
-EXTRA_VEHICLES = {"highway": 1, "merge": 2}  # vehicles beside vehicles_count: the AV (and the merge's merger)
+@functools.lru_cache(maxsize=256)
+def _routing(scenario: str, key: tuple) -> types.SimpleNamespace:
+    """The road's routes as highway-env plans them (``ControlledVehicle.plan_route_to``: its
+    ``RoadNetwork.shortest_path``, breadth first, ties to the first node in sorted order): ``edges`` the
+    ``(from, to)`` roads in the order of ``Road.edge`` ids, ``nodes`` every node, and ``paths [Nd, Nd, R]`` the
+    road ids of the shortest path from node ``a`` to node ``b`` (-1 past its end, all -1 where there is none)."""
+    from forsim.sim.road import network_keys
+
+    network, _ = _scenario_road(scenario, key)
+    edges = list(dict.fromkeys(k[:2] for k in network_keys(network)))
+    edge_index = {e: j for j, e in enumerate(edges)}
+    nodes = list(dict.fromkeys([n for e in edges for n in e]))
+    paths = np.full((len(nodes), len(nodes), ROUTE_EDGES - 1), -1, dtype=np.int64)
+    for a, start in enumerate(nodes):
+        for b, goal in enumerate(nodes):
+            path = network.shortest_path(start, goal)
+            roads = [edge_index[(path[i], path[i + 1])] for i in range(len(path) - 1)]
+            if len(roads) > ROUTE_EDGES - 1:
+                raise ValueError(f"a route of {len(roads) + 1} roads exceeds ROUTE_EDGES={ROUTE_EDGES}")
+            paths[a, b, :len(roads)] = roads
+    node_index = {n: j for j, n in enumerate(nodes)}
+    return types.SimpleNamespace(network=network, edges=edges, edge_index=edge_index, nodes=nodes,
+                                 edge_end=np.array([node_index[e[1]] for e in edges], dtype=np.int64),
+                                 node_index=node_index, paths=paths,
+                                 lane_index={k: j for j, k in enumerate(network_keys(network))})
+
+
+def routing(scenario: str, config: Mapping) -> types.SimpleNamespace:
+    """:func:`_routing` of ``scenario`` on highway-env config ``config`` (cached per configuration)."""
+    return _routing(scenario, _config_key(config))
+
+
+def _plan(out: dict[str, np.ndarray], n: int, routes: types.SimpleNamespace, lane: tuple, destination: str) -> None:
+    """``plan_route_to(destination)`` for vehicle ``n`` on ``lane``: the route ``[lane's road] + the shortest path
+    from the lane's end node`` (road ids) and its planned lane, and the destination's node id."""
+    path = routes.paths[routes.node_index[lane[1]], routes.node_index[destination]]
+    out["route"][n, 0] = routes.edge_index[lane[:2]]
+    out["route"][n, 1:] = path
+    out["route_lane"][n] = routes.lane_index[lane]
+    out["destination"][n] = routes.node_index[destination]
+
+
+def spawn_roundabout(seed: int, config: Mapping, capacity: int) -> dict[str, np.ndarray]:
+    """``RoundaboutGenericEnv._make_vehicles`` for highway-env seed ``seed``, as :func:`spawn_highway`'s arrays plus
+    each vehicle's route (``route [capacity, R]`` road ids, ``route_lane``) and ``destination`` (node id).
+
+    The AV 2.5 m before the end of the south access road at 8 m/s (target: the nearest of
+    ``RoundaboutEnv``'s action speeds), routed to the north exit; then ``vehicles_count`` vehicles of
+    ``ROUNDABOUT_TRIES`` draws each: a road of ``ROUNDABOUT_SPAWN_ROADS`` and a lane of it, a position 5 m
+    within its ends, kept at least ``ROUNDABOUT_SAFE_DISTANCE`` from every vehicle placed before; at
+    ``14 + 2 N(0, 1)`` m/s, routed to an exit drawn at random (or ``incoming_vehicle_destination``), with
+    ``randomize_behavior``'s exponent; every vehicle on its lane's heading (``make_on_lane``)."""
+    rng, _ = seeding.np_random(int(seed))
+    config = roundabout_config(config)
+    network, _ = scenario_road("roundabout", config)
+    routes = routing("roundabout", config)
+    count = int(config["vehicles_count"])
+    if count + 1 > capacity:
+        raise ValueError(f"{count} vehicles and the AV do not fit the world's {capacity} vehicle slots")
+    out = _empty_spawn(capacity, ROUTE_EDGES)
+    out["destination"] = np.full(capacity, -1, dtype=np.int64)
+    ego_lane = network.get_lane(ROUNDABOUT_EGO_LANE)
+    lon = ego_lane.length - ROUNDABOUT_EGO_BEFORE_END
+    point = ego_lane.position(lon, 0.0)
+    _place(out, 0, point, ROUNDABOUT_EGO_SPEED, mdp_target_speed(ROUNDABOUT_EGO_SPEED, ROUNDABOUT_TARGET_SPEEDS),
+           ego_lane.heading_at(lon))
+    _plan(out, 0, routes, tuple(network.get_closest_lane_index(point, ego_lane.heading_at(lon))),
+          ROUNDABOUT_EGO_DESTINATION)
+    placed, n = [point], 1
+    fixed = config.get("incoming_vehicle_destination")
+    for _ in range(count):
+        for _ in range(ROUNDABOUT_TRIES):
+            road = ROUNDABOUT_SPAWN_ROADS[rng.integers(0, len(ROUNDABOUT_SPAWN_ROADS))]
+            key = (*road, int(rng.integers(0, len(network.graph[road[0]][road[1]]))))
+            lane = network.get_lane(key)
+            lon = rng.uniform(5.0, max(5.0, lane.length - 5.0))
+            point = lane.position(lon, 0.0)
+            if any(np.linalg.norm(point - p) < ROUNDABOUT_SAFE_DISTANCE for p in placed):
+                continue
+            speed = ROUNDABOUT_SPEED + rng.normal() * ROUNDABOUT_SPEED_SPREAD
+            exits = ROUNDABOUT_DESTINATIONS
+            destination = exits[min(int(fixed), len(exits) - 1)] if fixed is not None \
+                else exits[rng.integers(0, len(exits))]
+            _place(out, n, point, speed, speed, lane.heading_at(lon))
+            _plan(out, n, routes, tuple(network.get_closest_lane_index(point, lane.heading_at(lon))), destination)
+            out["delta"][n] = rng.uniform(*DELTA_RANGE)
+            placed.append(point)
+            n += 1
+            break
+    return out
+
+
+SPAWN = {"highway": spawn_highway, "merge": spawn_merge, "roundabout": spawn_roundabout}  # scenario -> spawning
+ROUTED = ("roundabout",)  # the scenarios whose vehicles have routes
+EXTRA_VEHICLES = {"highway": 1, "merge": 2, "roundabout": 1}  # beside vehicles_count: the AV (, the merge's merger)
 
 
 def _largest(spec: Any) -> float:
@@ -370,7 +528,7 @@ class TorchWorld:
         self.pad_points = self.points if pad_points is None else int(pad_points)
         # The largest road any episode may draw fixes the lane slots and table points of every world's road.
         largest = {**self.config, **{k: _largest(v) for k, v in self.road_spec.items()}}
-        for key in ("lanes_count", "vehicles_count"):
+        for key in ("lanes_count", "vehicles_count", "roundabout_lanes"):
             if key in largest:
                 largest[key] = int(largest[key])
         biggest = road_arrays(self.scenario, largest)
@@ -379,6 +537,7 @@ class TorchWorld:
         self.lane_slots, self.table_points = int(biggest["valid"].sum()), biggest["arc_s"].shape[1] + 1
         biggest = road_arrays(self.scenario, largest, self.lane_slots, self.table_points)
         self.capacity = int(largest.get("vehicles_count", 0)) + EXTRA_VEHICLES[self.scenario]
+        self.route_length = ROUTE_EDGES if self.scenario in ROUTED else 0  # R: no routes on the highway, the merge
         E, N = self.E, self.capacity
         zeros = torch.zeros(E, N, dtype=dtype, device=self.device)
         lanes0 = torch.zeros(E, N, dtype=torch.int64, device=self.device)
@@ -392,8 +551,21 @@ class TorchWorld:
             alive=false.clone(),
             impact=torch.zeros(E, N, 2, dtype=dtype, device=self.device), has_impact=false.clone(),
             **{k: torch.full((E, N), DEFAULT_DRIVER[k], dtype=dtype, device=self.device) for k in DRIVER_FIELDS},
+            route=torch.full((E, N, self.route_length), -1, dtype=torch.int64, device=self.device),
+            route_head=lanes0.clone(), route_lane=torch.full_like(lanes0, -1),
             batch_size=[E, N], device=self.device,
         )
+        # where each vehicle's route leads (plan_route_to's destination node, -1: none) and every world's
+        # shortest paths between nodes (:func:`routing`), for the route planned again when a CBV is handed back
+        self.destination = torch.full_like(lanes0, -1)
+        nodes = len(routing(self.scenario, largest).nodes) if self.route_length else 0
+        self.paths = torch.full((E, nodes, nodes, max(self.route_length - 1, 0)), -1, dtype=torch.int64,
+                                device=self.device)
+        edges = len(routing(self.scenario, largest).edges) if self.route_length else 0
+        self.edge_end = torch.zeros(E, edges, dtype=torch.int64, device=self.device)  # each road's end node
+        # the Scene's lane topology (_scene_topology): successors without U-turns, the other branches
+        self.scene_successor = torch.full((E, self.lane_slots), -1, dtype=torch.int64, device=self.device)
+        self.scene_branches = torch.full((E, self.lane_slots, MAX_BRANCHES), -1, dtype=torch.int64, device=self.device)
         self.road = road_from_arrays([biggest] * E, dtype, self.device)
         self.frame = torch.zeros(E, dtype=torch.int64, device=self.device)
         self.seeds = torch.full((E,), -1, dtype=torch.int64, device=self.device)
@@ -415,13 +587,15 @@ class TorchWorld:
             raise ValueError(f"reset: {len(seeds)} seeds for {len(envs)} worlds")
         if not len(seeds):
             return
-        drawn, roads, drivers = [], [], []
+        drawn, roads, drivers, configs, topologies = [], [], [], [], []
         for seed in seeds:
             # World.reset's order of draws: the road (the domain's stream), highway-env's spawn, the drivers
             rng = np.random.default_rng(seed)
             config = {**self.config, **{key: draw(spec, rng) for key, spec in self.road_spec.items()}}
+            configs.append(config)
             drawn.append(SPAWN[self.scenario](seed, config, self.capacity))
             roads.append(road_arrays(self.scenario, config, self.lane_slots, self.table_points))
+            topologies.append(_scene_topology(self.scenario, _config_key(config), self.lane_slots))
             if self.drivers is not None:
                 drivers.append(self.drivers.draw(rng, int(drawn[-1]["alive"].sum())))
         stacked = {k: torch.as_tensor(np.stack([d[k] for d in drawn]), device=self.device) for k in drawn[0]}
@@ -429,7 +603,11 @@ class TorchWorld:
         for name in LANE_FIELDS + OBSTACLE_FIELDS:
             field = getattr(self.road, name)
             field[envs] = torch.as_tensor(np.stack([r[name] for r in roads]), device=self.device).to(field.dtype)
+        for name in ("successor", "branches"):
+            getattr(self, "scene_" + name)[envs] = torch.as_tensor(np.stack([tp[name] for tp in topologies]),
+                                                                   device=self.device)
         self.road.curved = self.road.curved or any(bool(np.any(r["amplitude"] != 0)) for r in roads)
+        self.road.circular_any = self.road.circular_any or any(bool(np.any(r["circular"])) for r in roads)
         t = self.traffic
         for name in ("x", "y", "yaw", "speed", "target_speed", "timer", "delta"):
             getattr(t, name)[envs] = stacked[name].to(getattr(t, name).dtype)
@@ -440,6 +618,15 @@ class TorchWorld:
         t.lane[envs] = lane
         t.target_lane[envs] = lane
         t.alive[envs] = stacked["alive"]
+        if self.route_length:
+            t.route[envs] = stacked["route"]
+            t.route_lane[envs] = stacked["route_lane"]
+            t.route_head[envs] = 0
+            self.destination[envs] = stacked["destination"]
+            self.paths[envs] = torch.as_tensor(np.stack([routing(self.scenario, c).paths for c in configs]),
+                                               device=self.device)
+            self.edge_end[envs] = torch.as_tensor(np.stack([routing(self.scenario, c).edge_end for c in configs]),
+                                                  device=self.device)
         for name in ("acc", "steer"):
             getattr(t, name)[envs] = 0.0
         for name in ("crashed", "has_impact"):
@@ -456,7 +643,8 @@ class TorchWorld:
 
     # Per-world state, world dim first (the history ring buffers' world dim is their second): what
     # :meth:`clone` indexes. The rest of the object (config, sizes) is shared by every world.
-    STATE = ("traffic", "road", "frame", "seeds", "overridden")
+    STATE = ("traffic", "road", "frame", "seeds", "overridden", "destination", "paths", "edge_end", "scene_successor",
+             "scene_branches")
     HISTORY = ("_hist", "_hist_valid")
 
     def clone(self, index: Sequence[int] | torch.Tensor) -> TorchWorld:
@@ -526,6 +714,8 @@ class TorchWorld:
         handed_back = self.overridden & ~override
         t.target_lane = torch.where(handed_back, t.lane, t.target_lane)
         t.timer = torch.where(handed_back, torch.zeros_like(t.timer), t.timer)
+        if self.route_length and bool(handed_back.any()):
+            self._plan_again(handed_back)
         acting = t.alive & ~t.crashed & ~override
         wander = None if self.drivers is None else self.drivers.wander_step(acting)
         t, idm_acc, idm_steer = decide(t, self.road, acting, wander)
@@ -541,6 +731,83 @@ class TorchWorld:
         self.overridden = override
         self.frame += 1
         self._record()
+
+    def _plan_again(self, vehicles: torch.Tensor) -> None:
+        """``plan_route_to(route[-1][1])`` for the routed ``vehicles [E, N]`` (``World.step_frame``'s hand-back): the
+        route from the current lane's road along the shortest path from its end node to the same destination."""
+        t = self.traffic
+        again = vehicles & (self.destination >= 0) & (t.route[..., 0] >= 0)
+        road_of = take_lanes(self.road.edge, t.lane)
+        end = take_lanes(self.edge_end, road_of)
+        e = torch.arange(self.E, device=self.device)[:, None].expand_as(end)
+        path = self.paths[e, end, self.destination.clamp(min=0)]  # [E, N, R - 1]
+        route = torch.cat((road_of[..., None], path), -1)
+        t.route = torch.where(again[..., None], route, t.route)
+        t.route_head = torch.where(again, torch.zeros_like(t.route_head), t.route_head)
+        t.route_lane = torch.where(again, t.lane, t.route_lane)
+
+    def _route_ahead(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(route, head)``: each vehicle's route from its current lane's road on (``World``'s ``_route_ahead``),
+        ``[E, N, R]`` and ``[E, N]``; no route (all -1) where there is none or the vehicle is off it."""
+        t = self.traffic
+        R = t.route.shape[-1]
+        if not R:
+            return t.route, t.route_head
+        road_of = take_lanes(self.road.edge, t.lane)
+        position = torch.arange(R, device=self.device)
+        match = (t.route == road_of[..., None]) & (position >= t.route_head[..., None]) & (road_of[..., None] >= 0)
+        head = torch.where(match.any(-1), match.to(torch.int8).argmax(-1), R)
+        return t.route, head
+
+    def route_lanes(self, count: int) -> torch.Tensor:
+        """``[E, N, count]`` the lane slots each vehicle drives on from its current lane, as ``World.route_lanes``:
+        at each lane's end :func:`forsim.sim.traffic.next_on_route` along its route from its current road on, and
+        without one (or past its end) the Scene's successor (no U-turns); -1 once no lane follows."""
+        route, head = self._route_ahead()
+        lanes = [self.traffic.lane]
+        for _ in range(count - 1):
+            current = lanes[-1]
+            if route.shape[-1]:
+                on_route = route_entry(route, head) >= 0
+                nxt, head = next_on_route(self.road, route, head, current)
+                nxt = torch.where(on_route, nxt, take_lanes(self.scene_successor, current))
+            else:
+                nxt = take_lanes(self.scene_successor, current)
+            lanes.append(torch.where(current >= 0, nxt, -1))
+        return torch.stack(lanes, -1)
+
+    def route_paths(self, horizon: float, step: float, min_speed: float = 0.0, lanes: int = 12) -> torch.Tensor:
+        """``[E, N, K, 2]`` where each vehicle would be at times ``0, step, ..., horizon`` [s] (``K = horizon / step +
+        1``) at its current speed (at least ``min_speed`` [m/s]) along its lane centres, as ``World.route_paths``:
+        its route, then highway-env's ``next_lane`` (U-turns included); past the last of ``lanes`` lanes, or where
+        none follows, on along the last lane's geometry."""
+        t, road = self.traffic, self.road
+        route, head = self._route_ahead()
+        current, seq = t.lane, [t.lane]
+        for _ in range(lanes - 1):
+            if route.shape[-1]:
+                nxt, head = next_on_route(road, route, head, current)
+            else:
+                nxt = take_lanes(road.successor, current)
+            current = torch.where(nxt >= 0, nxt, -1)
+            seq.append(current)
+        seq = torch.stack(seq, -1)  # [E, N, lanes], -1 once none follows
+        E, N, _ = seq.shape
+        length = torch.where(seq >= 0, road.length.gather(1, seq.clamp(min=0).reshape(E, -1)).reshape(seq.shape), 0.0)
+        lon, _ = lane_frame(road, t.xy)
+        start = -lon.gather(2, t.lane[..., None])[..., 0]  # the path's arc length where the current lane begins
+        begins = start[..., None] + torch.cat((torch.zeros_like(length[..., :1]), length.cumsum(-1)[..., :-1]), -1)
+        times = step * torch.arange(round(horizon / step) + 1, device=self.device, dtype=t.speed.dtype)
+        s = t.speed.clamp(min=min_speed)[..., None] * times  # [E, N, K]
+        real = seq >= 0
+        # a lane k is entered when s passed the end of lane k - 1 (strictly), as the while loop's test
+        beyond = s[..., None] - begins[..., None, :-1] - length[..., None, :-1] > 0  # [E, N, K, lanes - 1]
+        passed = torch.cat((torch.ones_like(beyond[..., :1]), beyond), -1) & real[..., None, :]
+        index = (passed.to(torch.int64).cumprod(-1).sum(-1) - 1).clamp(min=0)  # [E, N, K]
+        lane = seq.gather(2, index)
+        local = s - begins.gather(2, index)
+        xy = road.position(lane.reshape(E, -1), local.reshape(E, -1))
+        return xy.reshape(E, N, -1, 2)
 
     # --- export ---------------------------------------------------------------------------------------
 
@@ -605,11 +872,7 @@ class TorchWorld:
         agent_id[:, :k] = torch.where(present, chosen, -1)
         lanes, remap = self._crop_lanes()
         route = torch.full((E, Na, ROUTE_LANES), -1, dtype=torch.int64, device=dev)
-        lane_of = t.lane.gather(1, chosen)
-        steps = [lane_of]
-        for _ in range(ROUTE_LANES - 1):  # the lanes a vehicle without a route drives on: successors
-            steps.append(take_lanes(self.road.successor, steps[-1]).masked_fill(steps[-1] < 0, -1))
-        ahead = torch.stack(steps, -1)  # [E, k, R] lane slots
+        ahead = self.route_lanes(ROUTE_LANES).gather(1, chosen[..., None].expand(-1, -1, ROUTE_LANES))  # [E, k, R]
         mapped = remap.gather(1, torch.where(ahead >= 0, ahead, remap.shape[1] - 1).reshape(E, -1)).reshape(ahead.shape)
         route[:, :k] = torch.where(present[..., None], mapped, -1)
         return Scene(agents=agents, agent_valid=valid, role=role, cbv_slot=cbv_slot, agent_id=agent_id,
@@ -670,8 +933,9 @@ class TorchWorld:
             lane_valid=torch.arange(L, device=dev).expand(E, -1) < kept_ok.sum(1, keepdim=True),
             lane_width=take(road.width, 0.0, torch.float32),
             lane_speed_limit=take(road.speed_limit, 0.0, torch.float32),
-            lane_left=remapped(road.left), lane_right=remapped(road.right), lane_successor=remapped(road.successor),
-            lane_branches=torch.full((E, L, MAX_BRANCHES), -1, dtype=torch.int64, device=dev),
+            lane_left=remapped(road.left), lane_right=remapped(road.right),
+            lane_successor=remapped(self.scene_successor),
+            lane_branches=torch.stack([remapped(self.scene_branches[..., b]) for b in range(MAX_BRANCHES)], -1),
             lane_s0=s0, lane_length=take(road.arc_length, 0.0, torch.float32),
         )
         return fields, remap
@@ -700,10 +964,23 @@ def import_vehicles(torch_world: TorchWorld, env: int, vehicles: Sequence, keys:
         t.lane[env, n] = index[tuple(v.lane_index)]
         t.target_lane[env, n] = index[tuple(v.target_lane_index)]
         t.crashed[env, n] = bool(v.crashed)
+        if torch_world.route_length:
+            _import_route(torch_world, env, n, getattr(v, "route", None) or [])
         t.has_impact[env, n] = v.impact is not None
         t.impact[env, n] = torch.as_tensor(v.impact if v.impact is not None else (0.0, 0.0), dtype=t.impact.dtype,
                                            device=t.impact.device)
     torch_world.overridden[env] = False
+
+
+def _import_route(torch_world: TorchWorld, env: int, n: int, route: Sequence[tuple]) -> None:
+    """A highway-env ``vehicle.route`` (what is left of it: ``route[0]`` is the head) as vehicle ``n``'s route."""
+    t = torch_world.traffic
+    routes = routing(torch_world.scenario, torch_world.config)
+    t.route[env, n] = -1
+    t.route[env, n, :len(route)] = torch.as_tensor([routes.edge_index[tuple(r[:2])] for r in route], dtype=torch.int64)
+    t.route_head[env, n] = 0
+    t.route_lane[env, n] = routes.lane_index[tuple(route[0])] if route and route[0][2] is not None else -1
+    torch_world.destination[env, n] = routes.node_index[route[-1][1]] if route else -1
 
 
 def import_highway_env(world, torch_world: TorchWorld, env: int = 0) -> None:

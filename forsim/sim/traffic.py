@@ -4,12 +4,15 @@ One frame of highway-env's ``AbstractEnv._simulate`` is ``road.act()`` then ``ro
 same two steps are pure functions over a :class:`Traffic` state on a :class:`forsim.sim.road.Road`:
 
 1. :func:`decide` (``IDMVehicle.act`` for every vehicle not crashed and not overridden):
-   a. ``follow_road``: past a target lane's end (``after_end``), target its successor;
+   a. ``follow_road``: past a target lane's end (``after_end``), target the next lane: on the next road of
+      the vehicle's route (``next_lane`` with a route: the head is dropped when it is the lane's road), else
+      (no route, or one that does not go on from there) the lane's successor;
    b. ``change_lane_policy``: during a lane change, abort it when another vehicle changes into the same
       lane close ahead (``0 < d < desired_gap``); otherwise, once ``LANE_CHANGE_DELAY`` has passed on the
       vehicle's timer (then reset to 0), for each side lane (left, then right: a right lane that also
       passes wins, as in highway-env's loop) that is reachable, at a speed of at least 1 m/s, if MOBIL
-      (:func:`mobil`) accepts it, target it;
+      (:func:`mobil`) accepts it, target it (on the first road of a route, whose lane was planned, MOBIL
+      only moves towards that lane, without its incentive test);
    c. steering: ``ControlledVehicle.steering_control`` towards the target lane (:func:`steering_control`);
    d. acceleration: IDM (:func:`idm_acceleration`) behind the front vehicle on the current lane, and during a
       lane change the smaller of that and the IDM behind the front vehicle on the target lane, clipped to
@@ -29,7 +32,11 @@ Where this departs from highway-env, and why:
   its stale target.
 - Neighbours (``Road.neighbour_vehicles``) with equal longitudinal coordinates: highway-env keeps the last
   of equals as the front vehicle, here the first.
-- Routes (``vehicle.route``) are not modelled: on the roads covered (the highway, the merge) no vehicle has one.
+- Routes (``vehicle.route``, the junctions') are a list of roads with a head (:class:`Traffic`'s ``route``,
+  ``route_head``): ``next_lane``'s ``route.pop(0)`` moves the head on, and a road's lane is the one
+  ``next_lane_given_next_road`` picks from the lane's end (``Road.next_on_edge``), not from the vehicle's own
+  projected position; the two differ only where a road of another lane count begins and the vehicle is far
+  off its lane's centre.
 - The road's static obstacles (``road.objects``, :func:`with_obstacles`) take part as highway-env's: front
   vehicles in ``neighbour_vehicles`` (speed 0), whose own IDM acceleration is 0 (``acceleration`` returns 0 for an
   ego that is not a ``Vehicle``), and collision partners checked after every vehicle pair (the vehicle takes the
@@ -95,6 +102,12 @@ class Traffic:
     (MOBIL's); ``crashed``; ``impact`` ``[E, N, 2]`` [m] a collision's displacement still to apply
     (``has_impact``). Driver parameters: :data:`DRIVER_FIELDS`, highway-env's constants of the same
     upper-case names.
+
+    The planned route (``ControlledVehicle.route``): ``route [E, N, R]`` road (edge) ids of the Road, -1 past
+    its end (all -1: no route); ``route_head [E, N]`` the entry that is highway-env's ``route[0]`` (the ones
+    before it were popped by ``next_lane``); ``route_lane [E, N]`` the lane slot the route was planned from
+    (``plan_route_to``'s ``route[0] = lane_index``, the one entry with a lane id; meaningful while
+    ``route_head`` is 0).
     """
 
     x: torch.Tensor
@@ -118,6 +131,9 @@ class Traffic:
     time_wanted: torch.Tensor
     politeness: torch.Tensor
     min_acc_gain: torch.Tensor
+    route: torch.Tensor
+    route_head: torch.Tensor
+    route_lane: torch.Tensor
 
     @property
     def xy(self) -> torch.Tensor:
@@ -251,17 +267,22 @@ def neighbour_table(traffic: Traffic, lon: torch.Tensor, on: torch.Tensor) -> tu
 
 
 def mobil(view: View, table: tuple[torch.Tensor, torch.Tensor], world: torch.Tensor, vehicle: torch.Tensor,
-          lane: torch.Tensor, candidate: torch.Tensor) -> torch.Tensor:
+          lane: torch.Tensor, candidate: torch.Tensor, planned: torch.Tensor | None = None,
+          road: Road | None = None) -> torch.Tensor:
     """highway-env's ``IDMVehicle.mobil(lane_index)`` (no route) for ``Q`` (vehicle, candidate lane) queries:
     would the vehicle change to the candidate lane?
 
     Safety: the new follower's acceleration behind the vehicle must be at least ``-LANE_CHANGE_MAX_BRAKING_IMPOSED``.
     Incentive: ``a~_self - a_self + p (a~_new_follower - a_new_follower + a~_old_follower - a_old_follower)
     >= LANE_CHANGE_MIN_ACC_GAIN`` (``~``: after the change), all IDM accelerations with the vehicle's constants.
+    A planned lane (``self.route[0][2] is not None``: the first road of a route) replaces the incentive: the
+    candidate must lie on the planned lane's side, ``sign(candidate id - lane id) == sign(planned id - lane id)``
+    (so never away from it, nor off it), and ``a~_self >= -LANE_CHANGE_MAX_BRAKING_IMPOSED``.
 
     Args:
         table: :func:`neighbour_table`; world, vehicle, lane, candidate: ``[Q]`` the world, the vehicle slot, its
-            lane and the candidate lane.
+            lane (its target: MOBIL runs only when they agree) and the candidate lane; planned: ``[Q]`` the lane
+            slot of the route's planned lane, -1 where there is none; road: the Road, with ``planned``.
     Returns:
         ``[Q]`` bool.
     """
@@ -282,11 +303,32 @@ def mobil(view: View, table: tuple[torch.Tensor, torch.Tensor], world: torch.Ten
     self_ = (me, yes)
     new_rear_acc, new_rear_pred = acc(new_rear, new_front), acc(new_rear, self_)
     safe = new_rear_pred >= -LANE_CHANGE_MAX_BRAKING_IMPOSED
-    gain = acc(self_, new_front) - acc(self_, old_front)
+    self_pred = acc(self_, new_front)
+    gain = self_pred - acc(self_, old_front)
     params = view.take(me)
     gain = gain + params[:, _PARAMS["politeness"]] * (
         new_rear_pred - new_rear_acc + acc(old_rear, old_front) - acc(old_rear, self_))
-    return safe & (gain >= params[:, _PARAMS["min_acc_gain"]])
+    incentive = gain >= params[:, _PARAMS["min_acc_gain"]]
+    if planned is None:
+        return safe & incentive
+    own_id = lane_id(road, world, lane)
+    toward = torch.sign(lane_id(road, world, candidate) - own_id) == torch.sign(lane_id(road, world, planned) - own_id)
+    directed = toward & (self_pred >= -LANE_CHANGE_MAX_BRAKING_IMPOSED)
+    return safe & torch.where(planned >= 0, directed, incentive)
+
+
+def lane_id(road: Road, world: torch.Tensor, lane: torch.Tensor) -> torch.Tensor:
+    """``[Q]`` highway-env's lane id (``lane_index[2]``) of lane slots ``lane [Q]`` in worlds ``world [Q]``: the
+    number of lanes left of it on its road (``Road.left`` links); -1 slots read 0."""
+    out = torch.zeros_like(lane)
+    current = lane
+    for _ in range(road.left.shape[1]):
+        current = torch.where(current >= 0, road.left[world, current.clamp(min=0)], current)
+        step = current >= 0
+        if not bool(step.any()):
+            break
+        out = out + step.to(out.dtype)
+    return out
 
 
 # --- 4. lateral controller ----------------------------------------------------------------------------------
@@ -337,9 +379,57 @@ def with_obstacles(traffic: Traffic, road: Road) -> Traffic:
         timer=traffic.timer.new_zeros(E, O), crashed=torch.zeros_like(road.obstacle_valid),
         alive=road.obstacle_valid.clone(), impact=traffic.impact.new_zeros(E, O, 2),
         has_impact=torch.zeros_like(road.obstacle_valid),
-        **{k: torch.full_like(zeros, DEFAULT_DRIVER[k]) for k in DRIVER_FIELDS}, batch_size=[E, O],
+        **{k: torch.full_like(zeros, DEFAULT_DRIVER[k]) for k in DRIVER_FIELDS},
+        route=traffic.route.new_full((E, O, traffic.route.shape[-1]), -1),
+        route_head=traffic.route_head.new_zeros(E, O), route_lane=traffic.route_lane.new_full((E, O), -1),
+        batch_size=[E, O],
         device=traffic.device)
     return torch.cat((traffic, obstacles), 1)
+
+
+def route_entry(route: torch.Tensor, head: torch.Tensor) -> torch.Tensor:
+    """``[E, N]`` the road id at position ``head [E, N]`` of each vehicle's route ``[E, N, R]``, -1 past its end."""
+    R = route.shape[-1]
+    entry = route.gather(2, head.clamp(max=R - 1)[..., None])[..., 0]
+    return torch.where(head < R, entry, -1)
+
+
+def next_on_route(road: Road, route: torch.Tensor, head: torch.Tensor,
+                  lane: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """highway-env's ``RoadNetwork.next_lane(lane, route, position at the lane's end)`` for every vehicle.
+
+    1. The head of the route is dropped when it is the lane's road (``route.pop(0)``).
+    2. If the new head is a road starting where the lane's road ends, the next lane is that road's lane
+       (``Road.next_on_edge``: the same id where both roads have as many lanes, else the closest to the lane's
+       end); otherwise (no route, its end, or a head elsewhere, where highway-env warns) the lane's ``successor``
+       (-1: none).
+
+    Args:
+        route: ``[E, N, R]`` road ids (:class:`Traffic`'s); head, lane: ``[E, N]``.
+    Returns:
+        ``(next lane, head)``, each ``[E, N]``.
+    """
+    road_of = take_lanes(road.edge, lane)
+    head = head + ((route_entry(route, head) == road_of) & (road_of >= 0)).to(head.dtype)
+    following = route_entry(route, head)
+    starts_here = take_lanes(road.edge_from, following.clamp(min=0)) == take_lanes(road.edge_to, road_of.clamp(min=0))
+    E, N = lane.shape
+    on_route = road.next_on_edge.gather(1, lane.clamp(min=0)[..., None].expand(E, N, road.next_on_edge.shape[-1]))
+    on_route = on_route.gather(2, following.clamp(min=0)[..., None])[..., 0]
+    nxt = torch.where((following >= 0) & starts_here & (road_of >= 0), on_route, take_lanes(road.successor, lane))
+    return torch.where(lane >= 0, nxt, -1), head
+
+
+def follow_route(traffic: Traffic, road: Road, target: torch.Tensor,
+                 at_end: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``ControlledVehicle.follow_road`` for the vehicles ``at_end [E, N]`` past their target lane's end:
+    :func:`next_on_route` from the target lane (no lane on: the target stays).
+
+    Returns:
+        ``(target, route_head)``, each ``[E, N]``.
+    """
+    nxt, head = next_on_route(road, traffic.route, traffic.route_head, target)
+    return torch.where(at_end & (nxt >= 0), nxt, target), torch.where(at_end, head, traffic.route_head)
 
 
 def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
@@ -362,9 +452,14 @@ def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
     view = View(traffic, road, lon, vehicles=N)
     lane, target = traffic.lane, traffic.target_lane.clone()
     # a. follow_road
-    successor = take_lanes(road.successor, target)
-    target = torch.where(acting & after_end(road, lon).gather(2, target[..., None])[..., 0] & (successor >= 0),
-                         successor, target)
+    at_end = acting & after_end(road, lon).gather(2, target[..., None])[..., 0]
+    route_head = traffic.route_head
+    if own.route.shape[-1]:
+        target, route_head = follow_route(own, road, target[:, :N], at_end[:, :N])
+        target = torch.cat((target, traffic.target_lane[:, N:]), 1)
+    else:
+        successor = take_lanes(road.successor, target)
+        target = torch.where(at_end & (successor >= 0), successor, target)
     # b. change_lane_policy: MOBIL for the vehicles not changing lanes (their verdicts read no one's target), then
     # the abort test of those changing, which reads the targets the vehicles before them chose in this frame
     changing = lane != target
@@ -377,7 +472,11 @@ def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
         world, vehicle = (due & (candidate >= 0)).nonzero(as_tuple=True)
         candidate = candidate[world, vehicle]
         close = reach[world, vehicle, candidate]
-        change = close & mobil(view, table, world, vehicle, lane[world, vehicle], candidate)
+        planned = None
+        if own.route.shape[-1]:
+            first = (route_head[world, vehicle] == 0) & (own.route[world, vehicle, 0] >= 0)
+            planned = torch.where(first, own.route_lane[world, vehicle], -1)
+        change = close & mobil(view, table, world, vehicle, lane[world, vehicle], candidate, planned, road)
         target[world[change], vehicle[change]] = candidate[change]
     same_road = take_lanes(road.edge, lane) == take_lanes(road.edge, target)
     world, vehicle = (acting & changing & same_road).nonzero(as_tuple=True)
@@ -386,6 +485,8 @@ def decide(traffic: Traffic, road: Road, acting: torch.Tensor,
     traffic = own.clone(recurse=False)
     lane, target, timer, lon, lat = lane[:, :N], target[:, :N], timer[:, :N], lon[:, :N], lat[:, :N]
     traffic.target_lane, traffic.timer = target, timer
+    if own.route.shape[-1]:
+        traffic.route_head = route_head
     # c. steering, d. acceleration
     steer = steering_control(traffic, road, lon, lat, lateral_offset)
     world = torch.arange(E, device=lon.device).repeat_interleave(N)

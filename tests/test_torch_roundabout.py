@@ -1,0 +1,137 @@
+"""The roundabout in the batched torch world against highway-env's ``roundabout-generic-v0`` (issue 27, item 1).
+
+Spawning replayed draw for draw (positions, headings, lanes, routes, IDM exponents, timers, target speeds); whole
+episodes from the same seed, each vehicle on its route through the ring's circular lanes (``follow_road`` with a
+route, MOBIL's planned-lane rule); a CBV driven off its route and handed back plans its route again as
+``World.step_frame`` does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from forsim.envs.torch_world import TorchWorld, routing
+from forsim.envs.world import World
+from tests.conftest import compose_cfg
+from tests.test_torch_world import _frame_errors, _positions, _same_start
+
+F64 = torch.float64
+SEEDS = list(range(8))
+
+
+def _routes_equal(tw: TorchWorld, worlds: list[World]) -> None:
+    """Every vehicle's remaining route (from its head on) is highway-env's ``vehicle.route``."""
+    for e, world in enumerate(worlds):
+        routes = routing("roundabout", tw.config)
+        for v in world.vehicles:
+            n = world._id(v)
+            head = int(tw.traffic.route_head[e, n])
+            got = [r for r in tw.traffic.route[e, n, head:].tolist() if r >= 0]
+            assert got == [routes.edge_index[tuple(r[:2])] for r in v.route], (e, n)
+
+
+def test_roundabout_spawn_is_highway_envs_draw_for_draw():
+    """``reset(seed)`` gives highway-env's initial state for 8 seeds: the vehicles, their lanes, headings, IDM
+    exponents, timers and target speeds (the AV's 8 m/s, the nearest of RoundaboutEnv's action speeds), and each
+    vehicle's planned route to its drawn exit."""
+    tw, worlds = _same_start(compose_cfg("env=roundabout"), SEEDS)
+    for e, world in enumerate(worlds):
+        ids, _ = _positions(world)
+        np.testing.assert_allclose(tw.traffic.yaw[e, ids].numpy(), [v.heading for v in world.vehicles], atol=1e-12)
+    _routes_equal(tw, worlds)
+    assert tw.traffic.target_speed[:, 0].tolist() == [8.0] * len(SEEDS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("drive_cbv", [False, True])
+def test_whole_roundabout_episodes_from_the_same_seed(drive_cbv: bool):
+    """Every vehicle's trajectory stays within 1e-3 m of highway-env's for the whole 20 s episode, on 8 seeds, with
+    the routes equal at every frame (heads popped at the same lane ends); with a CBV braked hard for 3 s and then
+    handed back, which plans its route again from where it is."""
+    cfg = compose_cfg("env=roundabout")
+    tw, worlds = _same_start(cfg, SEEDS)
+    cbv = 1
+    errors = []
+    for frame in range(round(cfg.env.duration / cfg.env.dt)):
+        acc = torch.zeros(len(SEEDS), tw.capacity, dtype=F64)
+        steer, override = torch.zeros_like(acc), torch.zeros_like(acc, dtype=torch.bool)
+        driven = drive_cbv and 20 <= frame < 50
+        for e, world in enumerate(worlds):
+            controls = None
+            if driven:
+                controls = {cbv: (-4.0, 0.0)}
+                acc[e, cbv], override[e, cbv] = -4.0, True
+            world.step_frame(controls)
+        tw.step_frame(acc, steer, override)
+        errors.append(max(_frame_errors(tw, worlds)))
+        _routes_equal(tw, worlds)
+    first = next((k for k, err in enumerate(errors) if err >= 1e-3), None)
+    assert first is None, f"frame {first}: {errors[first]:.3g} m apart"
+
+
+def _stepped_pair(seed: int, frames: int) -> tuple[World, TorchWorld]:
+    """highway-env's roundabout and a float64 torch world, both from ``seed`` and ``frames`` frames on (the torch
+    world imported from highway-env's state, so that the checks below read one state)."""
+    from forsim.envs.torch_world import import_highway_env
+
+    cfg = compose_cfg("env=roundabout", "world=highway_env")
+    world = World(cfg.env, seed=seed)
+    for _ in range(frames):
+        world.step_frame()
+    tw = TorchWorld(cfg.env, batch=1, dtype=F64)
+    tw.reset([seed])
+    import_highway_env(world, tw)
+    return world, tw
+
+
+@pytest.mark.parametrize("seed, frames", [(0, 0), (1, 40), (2, 90), (5, 140)])
+def test_roundabout_scene_export_is_world_scene_on_the_same_state(seed: int, frames: int):
+    """The Scene from either world on one roundabout state: the ring's arcs resampled by arc length, the 24 nearest
+    lanes, the successors and the other branches at each node, and every agent's route lanes."""
+    from tests.test_torch_world import _assert_same_scene
+
+    world, tw = _stepped_pair(seed, frames)
+    ids = world.ids()
+    cbv = int(ids[1])
+    expected = world.scene({cbv: 0})
+    got = tw.scene(torch.tensor([[cbv, -1]]))[0]
+    _assert_same_scene(got, expected)
+    assert int((got.lane_branches >= 0).sum()) > 0  # the ring's exits are exported
+    assert int((got.agent_route >= 0).sum(-1).max()) > 1
+
+
+@pytest.mark.parametrize("seed, frames", [(0, 0), (3, 60), (4, 120)])
+def test_route_paths_are_world_route_paths(seed: int, frames: int):
+    """``TorchWorld.route_paths`` (the CBV selection's paths at junctions) are ``World.route_paths``: along each
+    vehicle's route through the ring and out of it, at its speed (at least 2 m/s), 5 s at 0.5 s."""
+    world, tw = _stepped_pair(seed, frames)
+    ids = world.ids()
+    expected = world.route_paths(ids, 5.0, 0.5, 2.0)
+    got = tw.route_paths(5.0, 0.5, 2.0)[0, ids]
+    np.testing.assert_allclose(got.numpy(), expected, atol=1e-6)
+
+
+def test_batched_cbv_selection_along_routes_is_cbv_selectors():
+    """The batched selection with route paths (conflicts, closest approach along the paths) picks CBVSelector's
+    vehicles world by world on 8 roundabout states."""
+    from forsim.envs.batched import BatchedCBVSelector
+    from forsim.envs.cbv import CBVSelector
+
+    for seed in range(8):
+        world, tw = _stepped_pair(seed, 10 * seed)
+        ids = world.ids()
+        t = tw.traffic
+        xy = t.xy
+        vel = t.speed[..., None] * torch.stack((torch.cos(t.yaw), torch.sin(t.yaw)), -1)
+        available = t.alive & ~t.crashed & tw.on_road()
+        available[:, 0] = False
+        paths = tw.route_paths(5.0, 0.5, 2.0)
+        batched = BatchedCBVSelector(1, 2, 60.0, 80.0)
+        slots = batched.fill(xy, vel, tw.av_lane_heading(), available, torch.zeros(1, 2, dtype=torch.bool), paths)
+        one = CBVSelector(2, 60.0, 80.0)
+        a = available[0, ids].numpy()
+        one.fill(xy[0, 0].numpy(), float(tw.av_lane_heading()[0]), vel[0, 0].numpy(), ids, xy[0, ids].numpy(),
+                 vel[0, ids].numpy(), a, paths=paths[0, ids].numpy(), av_path=paths[0, 0].numpy(), path_step=0.5)
+        assert slots[0].tolist() == one.slots.tolist(), seed
