@@ -53,8 +53,9 @@ from forsim.scene import MAX_BRANCHES, N_AGENT_FEATURES, ROUTE_LANES, Scene
 log = logging.getLogger(__name__)
 
 # Bump when the logs' content or layout changes: old cache files then fail to load. 2: Scene.lane_branches;
-# 3: no U-turn successors at the intersection's outer nodes; 4: Scene.agent_route, the road draws per scenario.
-DEMOS_VERSION = 4
+# 3: no U-turn successors at the intersection's outer nodes; 4: Scene.agent_route, the road draws per scenario;
+# 5: lanes equally far from the AV (to 1e-9 m) keep their map order in the Scene (LANE_RANK_DECIMALS).
+DEMOS_VERSION = 5
 
 
 def episode_seeds(kind: str, seed: int, n: int) -> list[int]:

@@ -94,6 +94,8 @@ ROLE_BACKGROUND = 2
 # highway-env's AbstractLane.VEHICLE_LENGTH: how far past either end of a lane ``on_lane`` still counts [m]
 # (not the vehicles' length, forsim.sim.VEHICLE_LENGTH = Vehicle.LENGTH, although both are 5 m).
 LANE_END_MARGIN = 5.0
+LANE_RANK_DECIMALS = 9  # the Scene ranks lanes by distance to the AV rounded to 1e-9 m: a tie of symmetric lanes
+# (the intersection's approaches) is then a tie in either world, whose float sums differ in the last bit
 # Branches kept per lane end besides the successor: a four-way junction's approach has three ways on.
 MAX_BRANCHES = 2
 ROUTE_LANES = 4  # lanes of an agent's route kept in a Scene: its lane now and the next three

@@ -21,10 +21,10 @@ F64 = torch.float64
 SEEDS = list(range(8))
 
 
-def _routes_equal(tw: TorchWorld, worlds: list[World]) -> None:
+def routes_equal(tw: TorchWorld, worlds: list[World], scenario: str = "roundabout") -> None:
     """Every vehicle's remaining route (from its head on) is highway-env's ``vehicle.route``."""
     for e, world in enumerate(worlds):
-        routes = routing("roundabout", tw.config)
+        routes = routing(scenario, tw.config)
         for v in world.vehicles:
             n = world._id(v)
             head = int(tw.traffic.route_head[e, n])
@@ -40,7 +40,7 @@ def test_roundabout_spawn_is_highway_envs_draw_for_draw():
     for e, world in enumerate(worlds):
         ids, _ = _positions(world)
         np.testing.assert_allclose(tw.traffic.yaw[e, ids].numpy(), [v.heading for v in world.vehicles], atol=1e-12)
-    _routes_equal(tw, worlds)
+    routes_equal(tw, worlds)
     assert tw.traffic.target_speed[:, 0].tolist() == [8.0] * len(SEEDS)
 
 
@@ -66,7 +66,7 @@ def test_whole_roundabout_episodes_from_the_same_seed(drive_cbv: bool):
             world.step_frame(controls)
         tw.step_frame(acc, steer, override)
         errors.append(max(_frame_errors(tw, worlds)))
-        _routes_equal(tw, worlds)
+        routes_equal(tw, worlds)
     first = next((k for k, err in enumerate(errors) if err >= 1e-3), None)
     assert first is None, f"frame {first}: {errors[first]:.3g} m apart"
 

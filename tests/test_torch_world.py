@@ -193,8 +193,8 @@ def test_scene_export_is_world_scene_on_the_same_state():
 
 def test_uncovered_scenarios_are_refused_naming_the_fix():
     with pytest.raises(ValueError, match="world=highway_env"):
-        check_covered("intersection")
-    for scenario in ("highway", "merge", "roundabout"):
+        check_covered("mix")
+    for scenario in ("highway", "merge", "roundabout", "intersection"):
         check_covered(scenario)
 
 
@@ -329,7 +329,7 @@ def _batched_env(overrides: tuple[str, ...], batch: int, **kwargs):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env", ["highway", "roundabout"])
+@pytest.mark.parametrize("env", ["highway", "roundabout", "intersection"])
 def test_batched_env_passes_torchrl_checks_and_is_traffic_env_world_by_world(env: str):
     """BatchedTrafficEnv on seed s, world 0, gives TrafficEnv's observations, CBV slots, rewards and dones on s (on
     the roundabout: CBVs chosen by conflicts along the routes)."""
@@ -381,7 +381,7 @@ def test_batched_evaluation_logs_what_highway_env_evaluation_logs():
 def test_world_torch_with_a_scenario_it_does_not_model_is_a_config_error():
     from forsim.config import ConfigError, validate
 
-    for env in ("intersection", "mix"):
+    for env in ("mix",):
         with pytest.raises(ConfigError, match="use world=highway_env"):
             validate(compose_cfg("world=torch", f"env={env}"))
     with pytest.raises(ConfigError, match="world.batch"):
@@ -445,7 +445,8 @@ def test_torchrl_collector_collects_from_every_world_at_once():
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("env", "demos"), [("highway", "matched"), ("highway", "human"), ("merge", "human"),
-                                           ("roundabout", "matched"), ("roundabout", "human")])
+                                           ("roundabout", "matched"), ("roundabout", "human"),
+                                           ("intersection", "matched"), ("intersection", "human")])
 def test_driving_logs_built_on_the_batched_world_are_highway_envs(env: str, demos: str):
     """The driving logs on world=torch: 3 episodes played 2 at a time give build_demos' logs (float64 world), for the
     world's own drivers and for demos=human's drawn roads (highway: 2-5 lanes, 10-40 vehicles; merge: 1 or 3 lanes,

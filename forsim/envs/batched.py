@@ -203,6 +203,7 @@ class BatchedTrafficEnv(EnvBase):
         state = {f"world.{n}": getattr(w, n).clone() for n in (*w.STATE, *w.HISTORY)}
         if w.drivers is not None:
             state.update({f"drivers.{n}": getattr(w.drivers, n).clone() for n in w.drivers.STATE})
+        state["world.host"] = w.host_state()  # the intersection's generators (its arrivals), the domain's
         state.update(slots=self.selector.slots.clone(), ctrl=self._ctrl.clone(), next_seed=self._next_seed,
                      last=None if self._last is None else self._last.clone())
         return state
@@ -219,6 +220,7 @@ class BatchedTrafficEnv(EnvBase):
         if w.drivers is not None:
             for name in w.drivers.STATE:
                 setattr(w.drivers, name, state[f"drivers.{name}"].clone().to(self.device))
+        w.load_host_state(state["world.host"])
         self.selector.slots = state["slots"].clone().to(self.device)
         self._ctrl = state["ctrl"].clone().to(self.device)
         self._next_seed = int(state["next_seed"])

@@ -2,5 +2,5 @@
 it so that config checks (``world=auto``'s choice, ``world=torch``'s problems) read them without importing torch or
 highway-env: a run refused for a bad value exits in a second, not after ten of imports."""
 
-COVERED = ("highway", "merge", "roundabout")  # cfg.env.name; the intersection and env=mix stay with highway-env
+COVERED = ("highway", "merge", "roundabout", "intersection")  # cfg.env.name; env=mix stays with highway-env
 DTYPE_NAMES = ("float32", "float64")  # world.dtype

@@ -26,14 +26,21 @@ Covered scenarios (:data:`COVERED`), each with its road and its spawning:
   route's planned lane, :mod:`forsim.sim.traffic`); a CBV handed back plans its route again
   (:meth:`TorchWorld._plan_again`); the Scene exports the route lanes and branches as ``World``'s, and the CBV
   selection reads the route paths (:meth:`TorchWorld.route_paths`).
+- ``intersection`` (highway-env's ``intersection-v0``): ``IntersectionEnv._make_road``'s four approaches, their
+  turns (``CircularLane``) and straights, and exits, on a ``RegulatedRoad``: every ``regulation_period`` road steps
+  :func:`forsim.sim.regulation.enforce_road_rules` makes the vehicles whose constant-speed routes conflict yield by
+  lane priority. :func:`spawn_intersection` and :meth:`TorchWorld._warm_up` replay ``_make_vehicles``: the first
+  vehicles, 3 s of traffic, the challenger, the AV, the removal of the vehicles near it. Between decision steps
+  (:meth:`TorchWorld._between_decisions`) the vehicles that left are removed and a new one may arrive, from the
+  world's own highway-env generator; every vehicle keeps its own slot (its id) for the episode, and ``order`` holds
+  highway-env's ``road.vehicles`` order (the AV after the reset's vehicles) where the rules and collisions read it.
 
-Both replay highway-env's draws with the same random generator highway-env seeds in ``reset(seed)``
+All replay highway-env's draws with the same random generator highway-env seeds in ``reset(seed)``
 (``gymnasium.utils.seeding.np_random``), draw for draw, so the same seed gives the same initial state as
 highway-env's (tested). The roads are built by highway-env's own road code once per road configuration
 (:func:`scenario_road`) and read into tensors (:func:`forsim.sim.road.network_arrays`). Draws are per episode on
-the host (a few hundred numbers); the frames run on ``device``. The intersection (its ``RegulatedRoad`` priorities, its spawning
-and removal between decisions) stays with highway-env: ``world=torch`` with it is a config error
-(:func:`check_covered`).
+the host (a few hundred numbers; the intersection's arrivals, a few per decision step); the frames run on
+``device``. ``env=mix`` stays with highway-env: ``world=torch`` with it is a config error (:func:`check_covered`).
 
 Vehicle slot ``n`` of a world is the vehicle's id (0 is the AV, then highway-env's ``road.vehicles`` order),
 as ``World``'s ids. The Scene export follows ``World.scene`` field by field (agent choice and order, history,
@@ -59,6 +66,7 @@ from forsim.envs.coverage import COVERED, DTYPE_NAMES
 from forsim.envs.world import draw
 from forsim.plain import to_plain
 from forsim.scene import (
+    LANE_RANK_DECIMALS,
     MAX_BRANCHES,
     N_AGENT_FEATURES,
     ROLE_AV,
@@ -69,6 +77,7 @@ from forsim.scene import (
     Scene,
 )
 from forsim.sim.bicycle import VEHICLE_LENGTH, VEHICLE_WIDTH
+from forsim.sim.regulation import enforce_road_rules, regulation_period
 from forsim.sim.road import (
     LANE_FIELDS,
     OBSTACLE_FIELDS,
@@ -121,6 +130,20 @@ ROUNDABOUT_SAFE_DISTANCE = 7.0  # [m] between spawned vehicles
 ROUNDABOUT_TRIES = 10  # draws of (road, lane, position) per vehicle before it is given up
 ROUNDABOUT_SPEED, ROUNDABOUT_SPEED_SPREAD = 14.0, 2.0  # [m/s] the others: 14 + 2 N(0, 1)
 ROUTE_EDGES = 12  # R: the roads of a planned route kept per vehicle (the roundabout's longest has 8)
+# IntersectionEnv._make_vehicles, _spawn_vehicle, _clear_vehicles
+INTERSECTION_TARGET_SPEEDS = (0.0, 4.5, 9.0)  # [m/s] IntersectionEnv's DiscreteMetaAction target_speeds (the AV's)
+INTERSECTION_WARM_UP = 3.0  # [s] simulated after the first vehicles spawn, before the challenger and the AV
+INTERSECTION_EGO_LON, INTERSECTION_EGO_SPREAD = 60.0, 5.0  # [m] the AV at 60 + 5 N(1, 1) on the south approach
+INTERSECTION_CLEAR_RADIUS = 20.0  # [m] other vehicles this close to the AV are removed ("prevent early collisions")
+INTERSECTION_SPAWN_LON = 5.0  # [m] added to a spawn's longitudinal position (plus position_deviation N(0, 1))
+INTERSECTION_SPAWN_SPEED = 8.0  # [m/s] plus speed_deviation N(0, 1)
+INTERSECTION_SPAWN_CLEARANCE = 15.0  # [m] a spawn this close to any vehicle is dropped
+INTERSECTION_SPAWN_RANGE = 80.0  # [m] the first vehicles spawn at np.linspace(0, 80, initial_vehicle_count)
+INTERSECTION_CHALLENGER = {"longitudinal": 60.0, "spawn_probability": 1.0, "go_straight": True,
+                           "position_deviation": 0.1, "speed_deviation": 0.0}
+INTERSECTION_LEAVING = 4 * VEHICLE_LENGTH  # [m] within this of an exit lane's end a vehicle has left
+# _make_vehicles sets these on the class it spawns (JunctionIDMVehicle), the AV's class too: per vehicle here
+JUNCTION_DRIVER = {"distance_wanted": 7.0, "comfort_acc_max": 6.0, "comfort_acc_min": -3.0}
 
 
 def check_covered(scenario: str, covered: Sequence[str] = COVERED) -> None:
@@ -139,6 +162,13 @@ def roundabout_config(config: Mapping) -> dict:
     from highway_env.envs.roundabout_env import RoundaboutGenericEnv
 
     return {**RoundaboutGenericEnv.default_config(), **config}
+
+
+def intersection_config(config: Mapping) -> dict:
+    """``IntersectionEnv``'s configuration with ``config``'s keys over its defaults."""
+    from highway_env.envs.intersection_env import IntersectionEnv
+
+    return {**IntersectionEnv.default_config(), **config}
 
 
 def merge_config(config: Mapping) -> dict:
@@ -162,6 +192,11 @@ def _scenario_road(scenario: str, key: tuple) -> tuple[Any, list]:
     if scenario == "roundabout":
         env = types.SimpleNamespace(config=roundabout_config(config), np_random=np.random.default_rng(0))
         RoundaboutGenericEnv._make_road(env)
+    elif scenario == "intersection":
+        from highway_env.envs.intersection_env import IntersectionEnv
+
+        env = types.SimpleNamespace(config=intersection_config(config), np_random=np.random.default_rng(0))
+        IntersectionEnv._make_road(env)
     else:
         env = types.SimpleNamespace(config=merge_config(config), np_random=np.random.default_rng(0))
         MergeGenericEnv._make_road(env)
@@ -390,17 +425,114 @@ def spawn_roundabout(seed: int, config: Mapping, capacity: int) -> dict[str, np.
     return out
 
 
-SPAWN = {"highway": spawn_highway, "merge": spawn_merge, "roundabout": spawn_roundabout}  # scenario -> spawning
-ROUTED = ("roundabout",)  # the scenarios whose vehicles have routes
-EXTRA_VEHICLES = {"highway": 1, "merge": 2, "roundabout": 1}  # beside vehicles_count: the AV (, the merge's merger)
+def _spawn_vehicle(rng: np.random.Generator, network, routes: types.SimpleNamespace, placed: Sequence[np.ndarray],
+                   longitudinal: float = 0.0, position_deviation: float = 1.0, speed_deviation: float = 1.0,
+                   spawn_probability: float = 0.6, go_straight: bool = False) -> dict | None:
+    """``IntersectionEnv._spawn_vehicle``, draw for draw from highway-env's generator ``rng``: with probability
+    ``spawn_probability`` a vehicle on a random approach, at ``longitudinal + 5 + position_deviation N(0, 1)`` m and
+    ``8 + speed_deviation N(0, 1)`` m/s, routed to another approach's exit (straight across if ``go_straight``),
+    dropped if within ``INTERSECTION_SPAWN_CLEARANCE`` of a vehicle at ``placed`` (``[2]`` each), else with
+    ``randomize_behavior``'s exponent. Returns the vehicle (position, heading, speed, lane slot, route, exponent) or
+    None."""
+    if rng.uniform() > spawn_probability:
+        return None
+    route = rng.choice(range(4), size=2, replace=False)
+    route[1] = (route[0] + 2) % 4 if go_straight else route[1]
+    lane = network.get_lane((f"o{route[0]}", f"ir{route[0]}", 0))
+    lon = longitudinal + INTERSECTION_SPAWN_LON + rng.normal() * position_deviation
+    speed = INTERSECTION_SPAWN_SPEED + rng.normal() * speed_deviation
+    xy, yaw = lane.position(lon, 0.0), lane.heading_at(lon)
+    if any(np.linalg.norm(np.asarray(p) - xy) < INTERSECTION_SPAWN_CLEARANCE for p in placed):
+        return None
+    out = _planned(network, routes, xy, yaw, f"o{route[1]}")
+    out.update(speed=speed, target_speed=speed, delta=rng.uniform(*DELTA_RANGE))
+    return out
 
 
-def _largest(spec: Any) -> float:
-    """The largest value a ``conf/demos`` distribution (or a constant) can draw (capacities of the worlds)."""
+def _planned(network, routes: types.SimpleNamespace, xy: np.ndarray, yaw: float, destination: str) -> dict:
+    """A vehicle made at ``xy``, heading ``yaw`` (its lane the closest, ``Vehicle.__init__``), with
+    ``plan_route_to(destination)``'s route."""
+    key = tuple(network.get_closest_lane_index(xy, yaw))
+    arrays = _empty_spawn(1, ROUTE_EDGES)
+    arrays["destination"] = np.full(1, -1, dtype=np.int64)
+    _plan(arrays, 0, routes, key, destination)
+    return {"xy": np.asarray(xy, dtype=np.float64), "yaw": float(yaw), "lane": routes.lane_index[key],
+            "route": arrays["route"][0], "route_lane": int(arrays["route_lane"][0]),
+            "destination": int(arrays["destination"][0])}
+
+
+def _intersection_ego(rng: np.random.Generator, network, routes: types.SimpleNamespace, config: Mapping) -> dict:
+    """``_make_vehicles``' controlled vehicle: on the south approach at ``60 + 5 N(1, 1)`` m at the speed limit,
+    heading as at 60 m, routed to ``destination`` (or a random exit), its target the nearest of the action speeds;
+    IDM's class exponent."""
+    lane = network.get_lane(("o0", "ir0", 0))
+    destination = config["destination"] or f"o{rng.integers(1, 4)}"
+    xy = lane.position(INTERSECTION_EGO_LON + INTERSECTION_EGO_SPREAD * rng.normal(1.0), 0.0)
+    out = _planned(network, routes, xy, lane.heading_at(INTERSECTION_EGO_LON), destination)
+    out.update(speed=float(lane.speed_limit), delta=DEFAULT_DRIVER["delta"],
+               target_speed=mdp_target_speed(float(lane.speed_limit), INTERSECTION_TARGET_SPEEDS))
+    return out
+
+
+def spawn_intersection(seed: int, config: Mapping, capacity: int) -> dict[str, np.ndarray]:
+    """The first part of ``IntersectionEnv._make_vehicles`` for highway-env seed ``seed``: ``initial_vehicle_count - 1``
+    calls of ``_spawn_vehicle`` at ``np.linspace(0, 80, initial_vehicle_count)`` (slots 1, 2, ...; slot 0, the AV's,
+    empty), as :func:`spawn_roundabout`'s arrays, with the intersection's IDM constants (``JUNCTION_DRIVER``) and
+    highway-env's generator under ``rng`` (it goes on drawing: :meth:`TorchWorld._warm_up` spawns the challenger
+    and the AV after 3 s of traffic, and the arrivals between decisions)."""
+    rng, _ = seeding.np_random(int(seed))
+    config = intersection_config(config)
+    network, _ = scenario_road("intersection", config)
+    routes = routing("intersection", config)
+    count = int(config["initial_vehicle_count"])
+    out = _empty_spawn(capacity, ROUTE_EDGES)
+    out["destination"] = np.full(capacity, -1, dtype=np.int64)
+    out.update({name: np.full(capacity, value) for name, value in JUNCTION_DRIVER.items()})
+    placed, n = [], 1
+    for lon in np.linspace(0, INTERSECTION_SPAWN_RANGE, count)[:count - 1]:
+        vehicle = _spawn_vehicle(rng, network, routes, placed, float(lon))
+        if vehicle is None:
+            continue
+        _place(out, n, vehicle["xy"], vehicle["speed"], vehicle["target_speed"], vehicle["yaw"])
+        out["route"][n], out["route_lane"][n] = vehicle["route"], vehicle["route_lane"]
+        out["destination"][n], out["delta"][n] = vehicle["destination"], vehicle["delta"]
+        placed.append(vehicle["xy"])
+        n += 1
+    out["rng"] = rng
+    return out
+
+
+@functools.lru_cache(maxsize=256)
+def _exit_lanes_of(scenario: str, key: tuple, slots: int) -> np.ndarray:
+    from forsim.sim.road import network_keys
+
+    network, _ = _scenario_road(scenario, key)
+    out = np.zeros(slots, dtype=bool)
+    for j, (f, t, _) in enumerate(network_keys(network)):
+        out[j] = "il" in f and "o" in t
+    return out
+
+
+def _exit_lanes(scenario: str, config: Mapping, slots: int) -> np.ndarray:
+    """``[slots]`` bool: the lanes ``_clear_vehicles``' ``is_leaving`` reads as exits (``"il" -> "o"`` roads)."""
+    return _exit_lanes_of(scenario, _config_key(config), slots)
+
+
+SPAWN = {"highway": spawn_highway, "merge": spawn_merge, "roundabout": spawn_roundabout,
+         "intersection": spawn_intersection}  # scenario -> its spawning
+ROUTED = ("roundabout", "intersection")  # the scenarios whose vehicles have routes
+# the vehicles beside vehicles_count: the AV (and the merge's merger); the intersection sizes its own
+EXTRA_VEHICLES = {"highway": 1, "merge": 2, "roundabout": 1, "intersection": 1}
+
+
+def _largest(spec: Any) -> Any:
+    """The largest value a ``conf/demos`` distribution (or a constant) can draw (capacities of the worlds); of a
+    choice of names (the intersection's destination), the first: names size nothing."""
     if not isinstance(spec, Mapping):
-        return float(spec)
+        return spec if isinstance(spec, str) else float(spec)
     if spec["dist"] == "choice":
-        return float(max(spec["values"]))
+        values = list(spec["values"])
+        return values[0] if isinstance(values[0], str) else float(max(values))
     return float(spec["high"])
 
 
@@ -434,31 +566,42 @@ class HumanDrivers:
         out["noise"] = np.stack([g.standard_normal(self.frames) for g in rng.spawn(n)])
         return out
 
-    def reset(self, traffic: Traffic, envs: torch.Tensor, drawn: list[dict[str, np.ndarray]]) -> None:
-        """Give the vehicles of worlds ``envs`` their drawn drivers (``HumanDriver.drive_like``)."""
-        from forsim.sim.bicycle import VEHICLE_LENGTH as LENGTH
-
-        for e, d in zip(envs.tolist(), drawn, strict=True):
+    def reset(self, traffic: Traffic, envs: torch.Tensor, drawn: list[dict[str, np.ndarray]],
+              slots: list[torch.Tensor] | None = None) -> None:
+        """Give the vehicles of worlds ``envs`` their drawn drivers (``HumanDriver.drive_like``), the ``k``-th to the
+        vehicle ``slots[i][k]`` of ``road.vehicles``' ``k``-th (default slot ``k``)."""
+        for i, (e, d) in enumerate(zip(envs.tolist(), drawn, strict=True)):
             n = len(d["desired_speed"])
-
-            def put(field, values, e=e, n=n):
-                field[e, :n] = torch.as_tensor(values, dtype=field.dtype, device=field.device)
-
-            put(traffic.target_speed, d["desired_speed"])
-            put(traffic.time_wanted, d["time_headway"])
-            put(traffic.distance_wanted, d["minimum_gap"] + LENGTH)
-            put(traffic.comfort_acc_max, d["max_acceleration"])
-            put(traffic.comfort_acc_min, -d["comfortable_deceleration"])
-            put(traffic.politeness, d["politeness"])
-            put(traffic.min_acc_gain, d["lane_change_threshold"])
-            traffic.delta[e] = DEFAULT_DRIVER["delta"]  # HumanDriver.create_from keeps IDMVehicle's class DELTA
-            put(self.delay, np.round(d["reaction_time"] / self.dt))
-            keep = np.exp(-self.dt / d["wander_time"])
-            put(self.keep, keep)
-            put(self.scale, d["lateral_wander"] * np.sqrt(1.0 - keep**2))
-            put(self.noise, d["noise"])
+            self._put(traffic, e, slice(0, n) if slots is None else slots[i], d)
         for field in (self.wander, self.acts, self.first, self.commands):
             field[envs] = 0
+
+    def arrive(self, traffic: Traffic, e: int, n: int, drawn: dict[str, np.ndarray]) -> None:
+        """Make the vehicle arriving in slot ``n`` of world ``e`` the driver ``drawn`` (:meth:`draw` of one)."""
+        self._put(traffic, e, slice(n, n + 1), drawn)
+        for field in (self.wander, self.acts, self.first, self.commands):
+            field[e, n] = 0
+
+    def _put(self, traffic: Traffic, e: int, slots: slice | torch.Tensor, d: dict[str, np.ndarray]) -> None:
+        """``HumanDriver.drive_like`` for the vehicles ``slots`` of world ``e``, in the order of ``d``'s entries."""
+        from forsim.sim.bicycle import VEHICLE_LENGTH as LENGTH
+
+        def put(field, values):
+            field[e, slots] = torch.as_tensor(values, dtype=field.dtype, device=field.device)
+
+        put(traffic.target_speed, d["desired_speed"])
+        put(traffic.time_wanted, d["time_headway"])
+        put(traffic.distance_wanted, d["minimum_gap"] + LENGTH)
+        put(traffic.comfort_acc_max, d["max_acceleration"])
+        put(traffic.comfort_acc_min, -d["comfortable_deceleration"])
+        put(traffic.politeness, d["politeness"])
+        put(traffic.min_acc_gain, d["lane_change_threshold"])
+        put(traffic.delta, np.full(len(d["desired_speed"]), DEFAULT_DRIVER["delta"]))  # create_from: the class's
+        put(self.delay, np.round(d["reaction_time"] / self.dt))
+        keep = np.exp(-self.dt / d["wander_time"])
+        put(self.keep, keep)
+        put(self.scale, d["lateral_wander"] * np.sqrt(1.0 - keep**2))
+        put(self.noise, d["noise"])
 
     # Per-world state, world dim first: what :meth:`clone` indexes.
     STATE = ("wander", "keep", "scale", "first", "delay", "acts", "commands", "noise")
@@ -528,7 +671,7 @@ class TorchWorld:
         self.pad_points = self.points if pad_points is None else int(pad_points)
         # The largest road any episode may draw fixes the lane slots and table points of every world's road.
         largest = {**self.config, **{k: _largest(v) for k, v in self.road_spec.items()}}
-        for key in ("lanes_count", "vehicles_count", "roundabout_lanes"):
+        for key in ("lanes_count", "vehicles_count", "roundabout_lanes", "initial_vehicle_count"):
             if key in largest:
                 largest[key] = int(largest[key])
         biggest = road_arrays(self.scenario, largest)
@@ -536,7 +679,10 @@ class TorchWorld:
         # past a whole number of CURVED_SAMPLE_STEPs (80.00000000000001 m), which takes one point more.
         self.lane_slots, self.table_points = int(biggest["valid"].sum()), biggest["arc_s"].shape[1] + 1
         biggest = road_arrays(self.scenario, largest, self.lane_slots, self.table_points)
+        frames = round(self.duration / self.dt) + 1 if max_frames is None else int(max_frames)
         self.capacity = int(largest.get("vehicles_count", 0)) + EXTRA_VEHICLES[self.scenario]
+        if self.scenario == "intersection":  # every vehicle of the episode keeps its own slot (its id)
+            self.capacity = int(largest["initial_vehicle_count"]) + 1 + frames // self.frames_per_decision
         self.route_length = ROUTE_EDGES if self.scenario in ROUTED else 0  # R: no routes on the highway, the merge
         E, N = self.E, self.capacity
         zeros = torch.zeros(E, N, dtype=dtype, device=self.device)
@@ -563,6 +709,20 @@ class TorchWorld:
                                 device=self.device)
         edges = len(routing(self.scenario, largest).edges) if self.route_length else 0
         self.edge_end = torch.zeros(E, edges, dtype=torch.int64, device=self.device)  # each road's end node
+        # RegulatedRoad: who yields now, and the road steps since the road was made (its REGULATION_FREQUENCY
+        # counter, the intersection's 3 s before the AV included); the next vehicle slot (= id) of an arrival
+        self.yielding = false.clone()
+        self.road_steps = torch.zeros(E, dtype=torch.int64, device=self.device)
+        self.next_slot = torch.zeros(E, dtype=torch.int64, device=self.device)
+        # each slot's rank in highway-env's road.vehicles (RegulatedRoad's pair order): the slot, but for the
+        # intersection's AV, appended after the vehicles of the reset (before any arrival)
+        self.order = torch.arange(N, dtype=torch.float64, device=self.device).expand(E, -1).clone()
+        self._spawn_rngs: list[np.random.Generator | None] = [None] * E
+        self._domain_rngs: list[np.random.Generator | None] = [None] * E
+        self._configs: list[dict | None] = [None] * E  # each world's highway-env config (its episode's road draws)
+        # the intersection's exit lanes (IntersectionEnv._clear_vehicles' is_leaving: "il" -> "o" roads)
+        self.exit_lane = torch.as_tensor(_exit_lanes(self.scenario, largest, self.lane_slots),
+                                         device=self.device).expand(E, -1).clone()
         # the Scene's lane topology (_scene_topology): successors without U-turns, the other branches
         self.scene_successor = torch.full((E, self.lane_slots), -1, dtype=torch.int64, device=self.device)
         self.scene_branches = torch.full((E, self.lane_slots, MAX_BRANCHES), -1, dtype=torch.int64, device=self.device)
@@ -572,7 +732,6 @@ class TorchWorld:
         self.overridden = false.clone()
         self._hist = torch.zeros(self.history, E, N, N_AGENT_FEATURES, dtype=torch.float32, device=self.device)
         self._hist_valid = torch.zeros(self.history, E, N, dtype=torch.bool, device=self.device)
-        frames = round(self.duration / self.dt) + 1 if max_frames is None else int(max_frames)
         self.drivers = HumanDrivers(E, N, self.driver_spec, self.dt, frames, dtype, self.device) \
             if self.driver_spec else None
 
@@ -587,18 +746,18 @@ class TorchWorld:
             raise ValueError(f"reset: {len(seeds)} seeds for {len(envs)} worlds")
         if not len(seeds):
             return
-        drawn, roads, drivers, configs, topologies = [], [], [], [], []
+        drawn, roads, configs, topologies, domain_rngs = [], [], [], [], []
         for seed in seeds:
             # World.reset's order of draws: the road (the domain's stream), highway-env's spawn, the drivers
             rng = np.random.default_rng(seed)
             config = {**self.config, **{key: draw(spec, rng) for key, spec in self.road_spec.items()}}
             configs.append(config)
+            domain_rngs.append(rng)
             drawn.append(SPAWN[self.scenario](seed, config, self.capacity))
             roads.append(road_arrays(self.scenario, config, self.lane_slots, self.table_points))
             topologies.append(_scene_topology(self.scenario, _config_key(config), self.lane_slots))
-            if self.drivers is not None:
-                drivers.append(self.drivers.draw(rng, int(drawn[-1]["alive"].sum())))
-        stacked = {k: torch.as_tensor(np.stack([d[k] for d in drawn]), device=self.device) for k in drawn[0]}
+        arrays = [k for k in drawn[0] if isinstance(drawn[0][k], np.ndarray)]
+        stacked = {k: torch.as_tensor(np.stack([d[k] for d in drawn]), device=self.device) for k in arrays}
         envs = envs.to(self.device)
         for name in LANE_FIELDS + OBSTACLE_FIELDS:
             field = getattr(self.road, name)
@@ -609,8 +768,9 @@ class TorchWorld:
         self.road.curved = self.road.curved or any(bool(np.any(r["amplitude"] != 0)) for r in roads)
         self.road.circular_any = self.road.circular_any or any(bool(np.any(r["circular"])) for r in roads)
         t = self.traffic
-        for name in ("x", "y", "yaw", "speed", "target_speed", "timer", "delta"):
-            getattr(t, name)[envs] = stacked[name].to(getattr(t, name).dtype)
+        for name in ("x", "y", "yaw", "speed", "target_speed", "timer", *DRIVER_FIELDS):
+            if name in stacked:
+                getattr(t, name)[envs] = stacked[name].to(getattr(t, name).dtype)
         # Vehicle.__init__: the lane is the closest one (with heading); ControlledVehicle targets it
         road = self.road[envs]
         lon, lat = lane_frame(road, t.xy[envs])
@@ -633,10 +793,26 @@ class TorchWorld:
             getattr(t, name)[envs] = False
         t.impact[envs] = 0.0
         self.overridden[envs] = False
+        self.yielding[envs] = False
         self.frame[envs] = 0
         self.seeds[envs] = torch.as_tensor(seeds, device=self.device)
+        for e, d, rng, config in zip(envs.tolist(), drawn, domain_rngs, configs, strict=True):
+            self._spawn_rngs[e], self._domain_rngs[e], self._configs[e] = d.get("rng"), rng, config
+        self.next_slot[envs] = stacked["alive"].sum(1)
+        self.road_steps[envs] = 0
+        self.order[envs] = torch.arange(self.capacity, dtype=self.order.dtype, device=self.device)
+        if self.scenario == "intersection":
+            self._warm_up(envs, configs)
         if self.drivers is not None:
-            self.drivers.reset(t, envs, drivers)
+            # World draws the drivers in road.vehicles order (the intersection's AV after the reset's vehicles)
+            slots = [self.order[e].argsort()[:int(self.next_slot[e])] for e in envs.tolist()]
+            self.drivers.reset(self.traffic, envs, [self.drivers.draw(rng, len(k))
+                                                    for rng, k in zip(domain_rngs, slots, strict=True)], slots)
+            # HumanDriver.create_from makes new vehicles: a yielding one's is_yielding is not carried over, nor the
+            # command of the intersection's 3 s before the reset (a new vehicle's action is zero)
+            self.yielding[envs] = False
+            self.traffic.acc[envs] = 0.0
+            self.traffic.steer[envs] = 0.0
         self._hist[:, envs] = 0.0
         self._hist_valid[:, envs] = False
         self._record(envs)
@@ -644,7 +820,10 @@ class TorchWorld:
     # Per-world state, world dim first (the history ring buffers' world dim is their second): what
     # :meth:`clone` indexes. The rest of the object (config, sizes) is shared by every world.
     STATE = ("traffic", "road", "frame", "seeds", "overridden", "destination", "paths", "edge_end", "scene_successor",
-             "scene_branches")
+             "scene_branches", "yielding", "next_slot", "road_steps", "exit_lane", "order")
+    # Host state per world (lists over worlds, copied by clone): the intersection's spawn generator (highway-env's
+    # np_random, on after reset), the driving logs' domain generator (the drivers of arrivals)
+    HOST = ("_spawn_rngs", "_domain_rngs", "_configs")
     HISTORY = ("_hist", "_hist_valid")
 
     def clone(self, index: Sequence[int] | torch.Tensor) -> TorchWorld:
@@ -662,7 +841,30 @@ class TorchWorld:
         for name in self.HISTORY:
             setattr(new, name, getattr(self, name)[:, index])
         new.drivers = None if self.drivers is None else self.drivers.clone(index)
+        for name in self.HOST:
+            setattr(new, name, [copy.deepcopy(getattr(self, name)[i]) for i in index.tolist()])
         return new
+
+    def host_state(self) -> dict[str, list]:
+        """The per-world host state (:data:`HOST`) as plain data: each generator's ``bit_generator.state``."""
+        state = {name: [None if g is None else g.bit_generator.state for g in getattr(self, name)]
+                 for name in self.HOST if name != "_configs"}
+        return {**state, "_configs": copy.deepcopy(self._configs)}
+
+    def load_host_state(self, state: Mapping[str, list]) -> None:
+        """Generators in the states of :meth:`host_state`."""
+        self._configs = copy.deepcopy(list(state["_configs"]))
+        for name in self.HOST:
+            if name == "_configs":
+                continue
+            gens = []
+            for st in state[name]:
+                g = None
+                if st is not None:
+                    g = np.random.Generator(getattr(np.random, st["bit_generator"])())
+                    g.bit_generator.state = st
+                gens.append(g)
+            setattr(self, name, gens)
 
     def vehicle_rows(self, vehicles: torch.Tensor, frames: int) -> torch.Tensor:
         """``[E, frames, F]``: the ``AgentFeature`` rows of vehicle slot ``vehicles [E]`` of each world at its newest
@@ -709,6 +911,16 @@ class TorchWorld:
                 their IDM/MOBIL decision. A vehicle overridden in the last frame and not in this one re-targets
                 its current lane and restarts its lane-change timer (``World.step_frame``'s hand-back).
         """
+        self._physics(acc, steer, override)
+        self.frame += 1
+        if self.scenario == "intersection":
+            self._between_decisions(self.frame % self.frames_per_decision == 0)
+        self._record()
+
+    def _physics(self, acc: torch.Tensor | None = None, steer: torch.Tensor | None = None,
+                 override: torch.Tensor | None = None) -> None:
+        """One frame's ``road.act()`` and ``road.step(dt)`` (:meth:`step_frame`'s arguments): the hand-back, every
+        vehicle's act, on the intersection ``RegulatedRoad``'s rules when they are due, then the step."""
         t = self.traffic
         override = torch.zeros_like(t.alive) if override is None else override & t.alive
         handed_back = self.overridden & ~override
@@ -727,10 +939,111 @@ class TorchWorld:
         if acc is not None:
             new_acc = torch.where(override, acc.to(self.dtype), new_acc)
             new_steer = torch.where(override, steer.to(self.dtype), new_steer)
-        self.traffic = advance(t, self.road, new_acc, new_steer, self.dt)
+        self.road_steps += 1
+        if self.scenario == "intersection":  # RegulatedRoad.step: the rules, then Road.step
+            due = self.road_steps % regulation_period(self.dt) == 0
+            if bool(due.any()):
+                t.target_speed, self.yielding = enforce_road_rules(t, self.road, self.yielding, due, self.order)
+        order = self.order if self.scenario == "intersection" else None  # elsewhere the AV comes first
+        self.traffic = advance(t, self.road, new_acc, new_steer, self.dt, order)
         self.overridden = override
-        self.frame += 1
-        self._record()
+
+    # --- the intersection's arrivals and departures ------------------------------------------------------
+
+    def _warm_up(self, envs: torch.Tensor, configs: list[dict]) -> None:
+        """The rest of ``IntersectionEnv._make_vehicles`` for the worlds ``envs`` just spawned
+        (:func:`spawn_intersection`, highway-env configs ``configs``): ``INTERSECTION_WARM_UP`` s of traffic without
+        the AV, then the challenger, then the AV (routed to ``destination``), then the vehicles within
+        ``INTERSECTION_CLEAR_RADIUS`` of the AV removed; the vehicles are then in slots 1, 2, ... in ``road.vehicles``
+        order (``World``'s ids)."""
+        warm = self.clone(envs)
+        warm.drivers = None  # highway-env's own vehicles until World makes them HumanDrivers, after the reset
+        for _ in range(round(INTERSECTION_WARM_UP / self.dt)):
+            warm._physics()
+        t = warm.traffic
+        for i, e in enumerate(envs.tolist()):
+            rng, config = self._spawn_rngs[e], intersection_config(configs[i])
+            network, _ = scenario_road("intersection", configs[i])
+            routes = routing("intersection", configs[i])
+            alive = t.alive[i].nonzero()[:, 0].tolist()
+            placed = [t.xy[i, n].double().cpu().numpy() for n in alive]
+            challenger = _spawn_vehicle(rng, network, routes, placed, **INTERSECTION_CHALLENGER)
+            ego = _intersection_ego(rng, network, routes, config)
+            order = [n for n in alive
+                     if np.linalg.norm(t.xy[i, n].double().cpu().numpy() - ego["xy"]) >= INTERSECTION_CLEAR_RADIUS]
+            keep_challenger = challenger is not None \
+                and np.linalg.norm(challenger["xy"] - ego["xy"]) >= INTERSECTION_CLEAR_RADIUS
+            source = torch.full((self.capacity,), -1, dtype=torch.int64)
+            source[1:1 + len(order)] = torch.as_tensor(order, dtype=torch.int64)
+            moved = warm.traffic[i][source.clamp(min=0).to(self.device)]
+            moved.alive = moved.alive & (source >= 0).to(self.device)
+            yielding = warm.yielding[i][source.clamp(min=0).to(self.device)] & moved.alive
+            self.traffic[e] = moved
+            self.yielding[e] = yielding
+            self.destination[e] = warm.destination[i][source.clamp(min=0).to(self.device)]
+            self._arrive(e, 0, ego)
+            count = 1 + len(order)
+            if keep_challenger:
+                self._arrive(e, count, challenger)
+                count += 1
+            self.next_slot[e] = count
+            self.road_steps[e] = warm.road_steps[i]
+            self.order[e] = torch.arange(self.capacity, dtype=torch.float64, device=self.device)
+            self.order[e, 0] = count - 0.5
+
+    def _arrive(self, e: int, n: int, vehicle: dict) -> None:
+        """Put ``vehicle`` (:func:`_spawn_vehicle`'s dict) in slot ``n`` of world ``e``: a new ``IDMVehicle`` made
+        on its lane, with the intersection's IDM constants, its route and exponent."""
+        t = self.traffic
+        values = {"x": vehicle["xy"][0], "y": vehicle["xy"][1], "yaw": vehicle["yaw"], "speed": vehicle["speed"],
+                  "acc": 0.0, "steer": 0.0, "target_speed": vehicle["target_speed"],
+                  "timer": ((vehicle["xy"][0] + vehicle["xy"][1]) * np.pi) % LANE_CHANGE_DELAY,
+                  **{**DEFAULT_DRIVER, **JUNCTION_DRIVER, "delta": vehicle["delta"]}}
+        for name, value in values.items():
+            getattr(t, name)[e, n] = float(value)
+        for name, value in (("lane", vehicle["lane"]), ("target_lane", vehicle["lane"]), ("route_head", 0),
+                            ("route_lane", vehicle["route_lane"])):
+            getattr(t, name)[e, n] = int(value)
+        t.route[e, n] = torch.as_tensor(vehicle["route"], dtype=torch.int64, device=self.device)
+        for name in ("crashed", "has_impact"):
+            getattr(t, name)[e, n] = False
+        t.impact[e, n] = 0.0
+        t.alive[e, n] = True
+        self.yielding[e, n] = False
+        self.overridden[e, n] = False
+        self.destination[e, n] = int(vehicle["destination"])
+
+    def _between_decisions(self, due: torch.Tensor) -> None:
+        """``IntersectionEnv.step``'s ``_clear_vehicles`` and ``_spawn_vehicle(spawn_probability)`` after each decision
+        step (worlds ``due [E]``), as ``World._between_decisions``: the vehicles leaving on an exit lane (within
+        ``INTERSECTION_LEAVING`` of its end; never the AV) are removed, then a new vehicle may arrive at an approach,
+        in the world's next slot; with a driver population it becomes a ``HumanDriver``."""
+        if not bool(due.any()):
+            return
+        t = self.traffic
+        lon, _ = lane_frame(self.road, t.xy)
+        lon = lon.gather(2, t.lane[..., None])[..., 0]
+        leaving = due[:, None] & t.alive & take_lanes(self.exit_lane, t.lane) \
+            & (lon >= take_lanes(self.road.length, t.lane) - INTERSECTION_LEAVING)
+        leaving[:, 0] = False
+        t.alive = t.alive & ~leaving
+        xy, alive = t.xy.double().cpu().numpy(), t.alive.cpu().numpy()
+        for e in due.nonzero()[:, 0].tolist():
+            config = self._configs[e]
+            network, _ = scenario_road("intersection", config)
+            vehicle = _spawn_vehicle(self._spawn_rngs[e], network, routing("intersection", config),
+                                     list(xy[e][alive[e]]), spawn_probability=float(
+                                         intersection_config(config)["spawn_probability"]))
+            if vehicle is None:
+                continue
+            n = int(self.next_slot[e])
+            if n >= self.capacity:
+                raise RuntimeError(f"world {e}: an arrival finds all {self.capacity} vehicle slots used: the episode "
+                                   "ran past the frames the world was built for (TorchWorld's max_frames)")
+            self._arrive(e, n, vehicle)
+            self.next_slot[e] = n + 1
+            if self.drivers is not None:
+                self.drivers.arrive(t, e, n, self.drivers.draw(self._domain_rngs[e], 1))
 
     def _plan_again(self, vehicles: torch.Tensor) -> None:
         """``plan_route_to(route[-1][1])`` for the routed ``vehicles [E, N]`` (``World.step_frame``'s hand-back): the
@@ -770,7 +1083,10 @@ class TorchWorld:
             if route.shape[-1]:
                 on_route = route_entry(route, head) >= 0
                 nxt, head = next_on_route(self.road, route, head, current)
-                nxt = torch.where(on_route, nxt, take_lanes(self.scene_successor, current))
+                # World.route_lanes drops a U-turn wherever it comes from (next_lane's fallback past a route's end)
+                u_turn = (nxt == take_lanes(self.road.successor, current)) \
+                    & take_lanes(self.road.successor_turns_back, current)
+                nxt = torch.where(on_route, torch.where(u_turn, -1, nxt), take_lanes(self.scene_successor, current))
             else:
                 nxt = take_lanes(self.scene_successor, current)
             lanes.append(torch.where(current >= 0, nxt, -1))
@@ -897,7 +1213,7 @@ class TorchWorld:
         s = torch.minimum(s.clamp(min=0.0), length)
         xy = centre_points(road, s.to(road.arc_s.dtype)).double()  # [E, La, own, 2]
         candidate = (point_ok.sum(-1) >= 2) & road.valid
-        rank = torch.where(candidate, distance, math.inf)
+        rank = torch.where(candidate, torch.round(distance, decimals=LANE_RANK_DECIMALS), math.inf)
         kept = torch.sort(rank, dim=1, stable=True).indices[:, :L]  # [E, min(La, L)]
         kept_ok = candidate.gather(1, kept)
         nk = kept.shape[1]

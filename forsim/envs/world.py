@@ -59,6 +59,7 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from forsim.plain import to_plain
 from forsim.scene import (
+    LANE_RANK_DECIMALS,
     MAX_BRANCHES,
     N_AGENT_FEATURES,
     ROLE_AV,
@@ -217,7 +218,7 @@ class _LaneMap:
         lat = np.array([c[1] for c in coords])
         raw_length = np.array([lane.length for lane in self.lanes])
         # highway-env's lane.distance, to rank the lanes
-        distance = np.abs(lat) + np.maximum(lon - raw_length, 0.0) + np.maximum(-lon, 0.0)
+        distance = np.round(np.abs(lat) + np.maximum(lon - raw_length, 0.0) + np.maximum(-lon, 0.0), LANE_RANK_DECIMALS)
 
         s = (s_av - self.back)[:, None] + self.grid  # [La, P]
         length = self.length[:, None]

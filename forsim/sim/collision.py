@@ -136,9 +136,11 @@ def sat_collisions(
     reach: torch.Tensor,
     valid: torch.Tensor,
     static: torch.Tensor | None = None,
+    rank: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """highway-env's collision step, ``Road.step``'s ``vehicle.handle_collisions(other, dt)`` for every pair
-    ``i < j`` of a set of vehicles in order, batched.
+    ``i < j`` of a set of vehicles in order (``rank [..., N]``, a permutation of ``0 .. N - 1`` per set: each box's
+    place in ``road.vehicles``; default the box order), batched.
 
     Per pair (``a`` = box ``i``, ``b`` = box ``j``), as ``RoadObject._is_colliding`` and
     ``utils.are_polygons_intersecting``:
@@ -172,7 +174,10 @@ def sat_collisions(
     dx, dy = x.unsqueeze(-2) - x.unsqueeze(-1), y.unsqueeze(-2) - y.unsqueeze(-1)  # [B, i, j] (x, y apart: faster)
     radius = (diagonal.unsqueeze(-1) + diagonal.unsqueeze(-2)) / 2 + reach.unsqueeze(-1)
     near = (dx * dx + dy * dy <= radius * radius) & (radius >= 0)  # |gap| <= radius, without the root
-    upper = torch.ones(n, n, dtype=torch.bool, device=boxes.device).triu(1)
+    if rank is None:
+        rank = torch.arange(n, device=boxes.device).expand(boxes.shape[0], n)
+    rank = rank.reshape(-1, n)
+    upper = rank.unsqueeze(-1) < rank.unsqueeze(-2)  # [B, i, j]: i before j (a = i, b = j)
     pair = near & upper & valid.unsqueeze(-1) & valid.unsqueeze(-2)
     if static is not None:
         pair &= ~(static.unsqueeze(-1) & static.unsqueeze(-2))
@@ -185,7 +190,7 @@ def sat_collisions(
     hit[w, i, j] = intersecting
     hit = (hit | hit.transpose(-1, -2)).any(-1)
     # Each vehicle keeps the impact of the last pair in loop order (i ascending, then j) that gives it one.
-    order = torch.where(will, i * n + j, -1)
+    order = torch.where(will, rank[w, i] * n + rank[w, j], -1)
     last = torch.full((boxes.shape[0], n), -1, dtype=torch.int64, device=boxes.device)
     flat = last.view(-1)
     flat.scatter_reduce_(0, w * n + i, order, reduce="amax")

@@ -42,7 +42,10 @@ highway-env's ``RoadNetwork.side_lanes``), ``successor`` (where ``next_lane`` ta
 at the lane's end; -1 if none), ``successor_turns_back`` (that successor starts more than 90 degrees against the
 lane's end heading: the U-turn onto the opposite approach at an intersection's outer node, which ``World``'s lane
 map drops, ``_LaneMap._turns_back``), ``edge`` (an id of the ``(from, to)`` road, for ``is_same_road``; -1 pads)
-and ``forbidden`` (``AbstractLane.forbidden``: MOBIL never changes into it, as the merge's ramp).
+``forbidden`` (``AbstractLane.forbidden``: MOBIL never changes into it, as the merge's ramp) and ``priority``
+(``AbstractLane.priority``, an integer, 0 by default and on padding: ``RegulatedRoad.respect_priorities`` makes the
+vehicle on the lane of lower priority yield, :mod:`forsim.sim.regulation`; the intersection's are 3 for the
+horizontal road's straight lanes and right turns, 2 for its left turns, 1 and 0 for the vertical road's).
 
 Routing (vehicles with a route): the ``(from, to)`` roads are ``Ed`` edge slots in ``edge`` id order (padded:
 ``edge_lanes`` 0, the rest -1), each from node ``edge_from [E, Ed]`` to node ``edge_to [E, Ed]`` (ids into
@@ -63,7 +66,7 @@ makes them front vehicles and collision partners. ``O`` may be 0.
 
 Which highway-env roads this covers: those whose lanes are all ``StraightLane``, ``SineLane`` or ``CircularLane``
 (``highway-v0``, the merges, the roundabouts, the intersection); :func:`network_arrays` refuses any other lane
-type by name. The junctions' priorities and the vehicles' routes are not road geometry: not here.
+type by name. The vehicles' routes are not road geometry: not here.
 """
 
 from __future__ import annotations
@@ -85,17 +88,17 @@ OBSTACLE_SIZE = 2.0  # [m] highway-env's RoadObject.LENGTH = RoadObject.WIDTH (a
 # table ``[La, Ed]`` and the obstacles ``[O]`` / ``[O, 2]``. Radius and turn 1: a circle's terms stay finite.
 LANE_PAD = {"start": (0.0, 0.0), "direction": (1.0, 0.0), "length": 0.0, "width": 0.0, "speed_limit": 0.0,
             "amplitude": 0.0, "pulsation": 0.0, "phase": 0.0, "left": NO_LANE, "right": NO_LANE,
-            "successor": NO_LANE, "edge": NO_LANE, "forbidden": False, "valid": False, "arc_length": 0.0,
-            "circular": False, "center": (0.0, 0.0), "radius": 1.0, "start_phase": 0.0, "turn": 1.0,
+            "successor": NO_LANE, "edge": NO_LANE, "forbidden": False, "priority": 0, "valid": False,
+            "arc_length": 0.0, "circular": False, "center": (0.0, 0.0), "radius": 1.0, "start_phase": 0.0, "turn": 1.0,
             "successor_turns_back": False}
 ARC_FIELDS = ("arc_lon", "arc_s", "arc_x", "arc_y")
 EDGE_PAD = {"edge_from": NO_NODE, "edge_to": NO_NODE, "edge_lane0": NO_LANE, "edge_lanes": 0}
 OBSTACLE_PAD = {"obstacle_xy": (0.0, 0.0), "obstacle_lane": 0, "obstacle_valid": False}
 # Every per-world field but the obstacles' (the lanes', the routing table's and the edges'): what a reset copies.
 LANE_FIELDS = ("start", "direction", "length", "width", "speed_limit", "amplitude", "pulsation", "phase", "left",
-               "right", "successor", "edge", "forbidden", "valid", "arc_lon", "arc_s", "arc_x", "arc_y", "arc_length",
-               "circular", "center", "radius", "start_phase", "turn", "successor_turns_back", "next_on_edge",
-               "edge_from", "edge_to", "edge_lane0", "edge_lanes")
+               "right", "successor", "edge", "forbidden", "priority", "valid", "arc_lon", "arc_s", "arc_x", "arc_y",
+               "arc_length", "circular", "center", "radius", "start_phase", "turn", "successor_turns_back",
+               "next_on_edge", "edge_from", "edge_to", "edge_lane0", "edge_lanes")
 OBSTACLE_FIELDS = tuple(OBSTACLE_PAD)
 
 
@@ -118,6 +121,7 @@ class Road:
     successor: torch.Tensor
     edge: torch.Tensor
     forbidden: torch.Tensor
+    priority: torch.Tensor
     valid: torch.Tensor
     arc_lon: torch.Tensor
     arc_s: torch.Tensor
@@ -410,6 +414,7 @@ def network_arrays(network, lanes: int | None = None, points: int | None = None,
         if type(lane) is SineLane:
             out["amplitude"][j], out["pulsation"][j], out["phase"][j] = lane.amplitude, lane.pulsation, lane.phase
         out["forbidden"][j] = bool(lane.forbidden)
+        out["priority"][j] = int(lane.priority)
         table = centre_table(lane, T)
         out["arc_lon"][j], out["arc_s"][j] = table["lon"], table["s"]
         out["arc_x"][j], out["arc_y"][j] = table["xy"][:, 0], table["xy"][:, 1]

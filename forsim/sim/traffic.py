@@ -536,13 +536,15 @@ def _aborted(traffic: Traffic, view: View, lon: torch.Tensor, world: torch.Tenso
     return abort
 
 
-def advance(traffic: Traffic, road: Road, acc: torch.Tensor, steer: torch.Tensor, dt: float) -> Traffic:
+def advance(traffic: Traffic, road: Road, acc: torch.Tensor, steer: torch.Tensor, dt: float,
+            order: torch.Tensor | None = None) -> Traffic:
     """``Vehicle.step`` for every alive vehicle, then ``Road.step``'s collision checks; returns the next state.
 
     The bicycle (:func:`forsim.sim.bicycle.bicycle_step`, with highway-env's crashed override and speed caps),
     a pending impact displacement (the vehicle is then crashed), the lane-change timer (``+dt``), the current
-    lane (closest with heading), then :func:`forsim.sim.collision.sat_collisions` on the new boxes, the road's
-    obstacles (``OBSTACLE_SIZE`` squares that never move) after the vehicles.
+    lane (closest with heading), then :func:`forsim.sim.collision.sat_collisions` on the new boxes in highway-env's
+    ``road.vehicles`` order (``order [E, N]``, each slot's rank; default the slot order), the road's obstacles
+    (``OBSTACLE_SIZE`` squares that never move) after the vehicles.
     """
     alive = traffic.alive
     x, y, yaw, speed, acc, steer = bicycle_step(traffic.x, traffic.y, traffic.yaw, traffic.speed, acc, steer, dt,
@@ -569,7 +571,12 @@ def advance(traffic: Traffic, road: Road, acc: torch.Tensor, steer: torch.Tensor
         boxes, velocity = torch.cat((boxes, obstacle), 1), torch.cat((velocity, velocity.new_zeros(E, O, 2)), 1)
         reach, valid = torch.cat((reach, reach.new_zeros(E, O)), 1), torch.cat((alive, road.obstacle_valid), 1)
         static = (torch.arange(N + O, device=alive.device) >= N).expand(E, -1)
-    hit, impact, has_impact = sat_collisions(boxes, velocity * dt, reach, valid, static)
+    rank = None
+    if order is not None:
+        rank = order.argsort(-1).argsort(-1)
+        if O:
+            rank = torch.cat((rank, N + torch.arange(O, device=rank.device).expand(E, O)), 1)
+    hit, impact, has_impact = sat_collisions(boxes, velocity * dt, reach, valid, static, rank)
     out.crashed = out.crashed | hit[:, :N]
     out.impact, out.has_impact = impact[:, :N], has_impact[:, :N]
     return out

@@ -1,0 +1,97 @@
+"""The intersection in the batched torch world against highway-env's ``intersection-v0`` (issue 27, item 1).
+
+Reset replays ``IntersectionEnv._make_vehicles`` draw for draw, including its 3 s of traffic before the challenger and
+the AV and the removal of the vehicles near the AV; whole episodes from the same seed follow highway-env's
+``RegulatedRoad`` (who yields, and when), its departures at the exits and its arrivals after each decision step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from forsim.envs.torch_world import TorchWorld, import_highway_env
+from forsim.envs.world import World
+from tests.conftest import compose_cfg
+from tests.test_torch_roundabout import routes_equal
+from tests.test_torch_world import _frame_errors, _positions, _same_start
+
+F64 = torch.float64
+SEEDS = list(range(8))
+
+
+def _alive_ids_equal(tw: TorchWorld, worlds: list[World]) -> None:
+    """The vehicles on the road are highway-env's, id for id (arrivals in the same slots, departures gone)."""
+    for e, world in enumerate(worlds):
+        ids, _ = _positions(world)
+        assert sorted(tw.traffic.alive[e].nonzero()[:, 0].tolist()) == sorted(ids), e
+
+
+def test_intersection_reset_is_highway_envs_draw_for_draw():
+    """``reset(seed)`` gives highway-env's state after its reset for 8 seeds: the first vehicles after 3 s of traffic
+    (positions to 1e-9 m), the challenger, the AV on its route to o1 at 10 m/s (target 9 m/s), the vehicles near it
+    removed, each vehicle's lane, heading, route, IDM constants and timer."""
+    tw, worlds = _same_start(compose_cfg("env=intersection"), SEEDS)
+    _alive_ids_equal(tw, worlds)
+    routes_equal(tw, worlds, "intersection")
+    for e, world in enumerate(worlds):
+        for v in world.vehicles:
+            n = world._id(v)
+            assert tw.traffic.distance_wanted[e, n].item() == v.DISTANCE_WANTED
+            assert tw.traffic.comfort_acc_min[e, n].item() == v.COMFORT_ACC_MIN
+            assert bool(tw.yielding[e, n]) == bool(getattr(v, "is_yielding", False))
+    assert tw.traffic.target_speed[:, 0].tolist() == [9.0] * len(SEEDS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("drive_cbv", [False, True])
+def test_whole_intersection_episodes_from_the_same_seed(drive_cbv: bool):
+    """Every vehicle's trajectory stays within 1e-3 m of highway-env's for the whole 15 s episode on 8 seeds, with the
+    same vehicles on the road at every frame (arrivals, departures) and the same yielding ones; with a CBV braked for
+    3 s and handed back."""
+    cfg = compose_cfg("env=intersection")
+    tw, worlds = _same_start(cfg, SEEDS)
+    cbv = 1
+    errors = []
+    for frame in range(round(cfg.env.duration / cfg.env.dt)):
+        acc = torch.zeros(len(SEEDS), tw.capacity, dtype=F64)
+        steer, override = torch.zeros_like(acc), torch.zeros_like(acc, dtype=torch.bool)
+        driven = drive_cbv and 20 <= frame < 50
+        for e, world in enumerate(worlds):
+            controls = None
+            if driven and cbv in world.ids():
+                controls = {cbv: (-4.0, 0.0)}
+                acc[e, cbv], override[e, cbv] = -4.0, True
+            world.step_frame(controls)
+        tw.step_frame(acc, steer, override)
+        _alive_ids_equal(tw, worlds)
+        errors.append(max(_frame_errors(tw, worlds)))
+        routes_equal(tw, worlds, "intersection")
+        for e, world in enumerate(worlds):
+            for v in world.vehicles:
+                assert bool(tw.yielding[e, world._id(v)]) == bool(getattr(v, "is_yielding", False)), (frame, e)
+    first = next((k for k, err in enumerate(errors) if err >= 1e-3), None)
+    assert first is None, f"frame {first}: {errors[first]:.3g} m apart"
+
+
+@pytest.mark.parametrize("seed, frames", [(0, 0), (1, 40), (2, 90), (5, 140)])
+def test_intersection_scene_export_is_world_scene_on_the_same_state(seed: int, frames: int):
+    """The Scene from either world on one intersection state: the 20 lanes, the turns' arcs, the successors without
+    the exits' U-turns, the other branches at each approach, every agent's route lanes."""
+    from tests.test_torch_world import _assert_same_scene
+
+    cfg = compose_cfg("env=intersection", "world=highway_env")
+    world = World(cfg.env, seed=seed)
+    for _ in range(frames):
+        world.step_frame()
+    tw = TorchWorld(cfg.env, batch=1, dtype=F64)
+    tw.reset([seed])
+    import_highway_env(world, tw)
+    ids = world.ids()
+    cbv = int(ids[1])
+    expected = world.scene({cbv: 0})
+    got = tw.scene(torch.tensor([[cbv, -1]]))[0]
+    _assert_same_scene(got, expected)
+    np.testing.assert_allclose(tw.route_paths(5.0, 0.5, 2.0)[0, ids].numpy(), world.route_paths(ids, 5.0, 0.5, 2.0),
+                               atol=1e-6)
