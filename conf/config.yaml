@@ -28,7 +28,8 @@ device: cpu
 # them. Relative paths are taken from the directory the command is launched in; the
 # FORSIM_CACHE environment variable overrides it.
 cache_dir: ${oc.env:FORSIM_CACHE,outputs/cache}
-# Torch intra-op threads; null leaves torch's default.
+# Torch intra-op threads; null: forsim's policy (forsim.threads.default_threads): OMP_NUM_THREADS if set,
+# else half the cores this process may use (1 to 4), so a second run beside it does not oversubscribe them.
 threads: null
 # Processes that play the driving logs' and the evaluation's episodes (the same results for any number);
 # null: one per core. At most one per 8 episodes (forsim.demos.EPISODES_PER_WORKER): a process takes seconds to start.

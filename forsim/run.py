@@ -70,8 +70,6 @@ def _timed(name: str, stage, *args):
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     """The recipe of one run in ``run_dir`` (module docstring); returns the evaluation metrics."""
-    import torch
-
     from forsim.algos import uses_forward_simulation
     from forsim.demos import demos_stage
     from forsim.evaluate import evaluate_stage
@@ -79,13 +77,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     from forsim.frea import feasibility_stage, frea_stage
     from forsim.pretrain import pretrain_stage
     from forsim.recipes import recipe_of
+    from forsim.threads import describe as describe_threads
+    from forsim.threads import set_threads
 
     validate(cfg)
     seed_everything(cfg.seed)
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
+    set_threads(cfg.threads)  # null: the policy's default (forsim.threads.default_threads)
     log.info("forsim run: %s", describe(cfg))
     log.info("run folder: %s", run_dir)
+    log.info("threads: %s", describe_threads())
     if not uses_forward_simulation(cfg.algo):
         log.info("algo=%s does not forward-simulate: rollout=%s and others=%s are recorded but not used",
                  cfg.algo.name, cfg.rollout.name, cfg.others.name)

@@ -16,6 +16,11 @@ import torch
 from omegaconf import OmegaConf
 
 from forsim.config import CONFIG_MODULE, compose, group_choices
+from forsim.threads import set_threads
+
+# The tests run with the threads a run takes (forsim.threads: on 2 cores, 1, which never waits for a descheduled
+# thread; torch came first here, so libgomp keeps its spinning wait, which one thread does not use).
+set_threads(None)
 
 
 def compose_cfg(*overrides: str):

@@ -11,11 +11,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from forsim.bench import env, evallog, fidelity, forward, parity, planner, predictor, world
+from forsim.bench import env, evallog, fidelity, forward, parity, planner, predictor, threads, world
 
 # name -> benchmark module
 COMMANDS = {"planner": planner, "env": env, "forward": forward, "world": world, "parity": parity, "evallog": evallog,
-            "fidelity": fidelity, "predictor": predictor}
+            "fidelity": fidelity, "predictor": predictor, "threads": threads}
 
 
 def main(argv: list[str] | None = None) -> None:
