@@ -139,10 +139,10 @@ def run_episodes(env, policy: TrafficPolicy, seeds: list[int], progress: bool = 
 
 
 def _new_frames_batched(obs: TensorDictBase, worlds: torch.Tensor, frames: int, episode: np.ndarray,
-                        seed: np.ndarray, scenario: str, tick0: np.ndarray, dt: float,
+                        seed: np.ndarray, scenario: np.ndarray, tick0: np.ndarray, dt: float,
                         crashed: torch.Tensor, on_road: torch.Tensor) -> pd.DataFrame:
     """:func:`_new_frames` for the worlds ``worlds [W]`` of a batched observation (Scene batch ``[E]``) at once;
-    ``episode, seed, tick0 [E]`` per world, ``crashed [E, V]`` each world's vehicles' crash flags (by id),
+    ``episode, seed, scenario, tick0 [E]`` per world, ``crashed [E, V]`` each world's vehicles' crash flags (by id),
     ``on_road [E, frames, V]`` theirs at each new frame (``BatchedTrafficEnv.frame_on_road``: the world's own
     ``Vehicle.on_road``, which the Scene's lanes approximate for highway-env's log at a cost of 40% of the
     batched evaluation)."""
@@ -157,7 +157,7 @@ def _new_frames_batched(obs: TensorDictBase, worlds: torch.Tensor, frames: int, 
     tick = tick0[world] + f_idx.numpy()
     out.insert(0, "episode", episode[world])
     out.insert(1, "seed", seed[world])
-    out.insert(2, "scenario", scenario)
+    out.insert(2, "scenario", scenario[world])
     out.insert(3, "tick", tick)
     out.insert(4, "time", np.round(tick * dt, 6))
     out.insert(5, "agent_id", ids.numpy())
@@ -220,7 +220,8 @@ def run_episodes_batched(env, policy: TrafficPolicy, seeds: list[int], progress:
         step = td.cpu()  # the log is built on the host (a no-op on device=cpu): one copy per decision step
         obs = step["next"]
         worlds = torch.as_tensor(np.flatnonzero(active), device="cpu")  # rows of the host's copy
-        rows = _new_frames_batched(obs, worlds, frames, episode, seed, env.world.scenario, tick + 1, dt,
+        scenario = np.array(env.world.scenario_names(), dtype=object)  # each world's episode's (env=mix)
+        rows = _new_frames_batched(obs, worlds, frames, episode, seed, scenario, tick + 1, dt,
                                    env.world.traffic.crashed.cpu(), env.frame_on_road.cpu())
         rows["reward"] = _step_rewards_batched(rows, step, tick + frames, worlds)
         parts.append(rows.drop(columns="_world"))

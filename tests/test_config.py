@@ -102,8 +102,9 @@ def test_one_evaluation_key_on_both_worlds_with_each_budgets_counts():
         assert eval_episodes(make(f"budget={budget}", "world=highway_env")) == on_highway_env
         assert eval_episodes(make(f"budget={budget}", "world=torch")) == on_torch
         assert eval_episodes(make(f"budget={budget}")) == on_torch  # world=auto on the highway: torch
-        assert eval_episodes(make(f"budget={budget}", "env=mix")) == on_highway_env  # not covered yet
-        assert eval_episodes(make(f"budget={budget}", "env=roundabout")) == on_torch
+        for env in ("roundabout", "intersection", "mix"):  # world=auto on every scenario: torch
+            assert eval_episodes(make(f"budget={budget}", f"env={env}")) == on_torch
+        assert eval_episodes(make(f"budget={budget}", "env=mix", "world=highway_env")) == on_highway_env
     for world in ("torch", "highway_env"):  # a count given holds on either world
         assert eval_episodes(make("budget.eval.episodes=7", f"world={world}")) == 7
 

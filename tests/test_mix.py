@@ -118,7 +118,7 @@ def test_evaluation_logs_name_the_scenario_and_the_tables_break_rows_down_by_it(
     log = pd.concat(parts, ignore_index=True)
     run = tmp_path / "sweep" / "run0"
     (run / ".hydra").mkdir(parents=True)
-    cfg = compose(["env=mix", "algo=il", "budget=tiny"])
+    cfg = compose(["env=mix", "algo=il", "budget=tiny", "world=highway_env"])  # tables label torch runs mix@torch
     write_episode_metrics(run, log, cfg)
     by_scenario = write_scenario_metrics(run, log, cfg)
     write_metrics(run, log, cfg)

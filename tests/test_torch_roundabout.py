@@ -24,7 +24,7 @@ SEEDS = list(range(8))
 def routes_equal(tw: TorchWorld, worlds: list[World], scenario: str = "roundabout") -> None:
     """Every vehicle's remaining route (from its head on) is highway-env's ``vehicle.route``."""
     for e, world in enumerate(worlds):
-        routes = routing(scenario, tw.config)
+        routes = routing(scenario, tw._configs[e])
         for v in world.vehicles:
             n = world._id(v)
             head = int(tw.traffic.route_head[e, n])

@@ -193,8 +193,8 @@ def test_scene_export_is_world_scene_on_the_same_state():
 
 def test_uncovered_scenarios_are_refused_naming_the_fix():
     with pytest.raises(ValueError, match="world=highway_env"):
-        check_covered("mix")
-    for scenario in ("highway", "merge", "roundabout", "intersection"):
+        check_covered("racetrack")
+    for scenario in ("highway", "merge", "roundabout", "intersection", "mix"):
         check_covered(scenario)
 
 
@@ -329,7 +329,7 @@ def _batched_env(overrides: tuple[str, ...], batch: int, **kwargs):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env", ["highway", "roundabout", "intersection"])
+@pytest.mark.parametrize("env", ["highway", "roundabout", "intersection", "mix"])
 def test_batched_env_passes_torchrl_checks_and_is_traffic_env_world_by_world(env: str):
     """BatchedTrafficEnv on seed s, world 0, gives TrafficEnv's observations, CBV slots, rewards and dones on s (on
     the roundabout: CBVs chosen by conflicts along the routes)."""
@@ -381,9 +381,8 @@ def test_batched_evaluation_logs_what_highway_env_evaluation_logs():
 def test_world_torch_with_a_scenario_it_does_not_model_is_a_config_error():
     from forsim.config import ConfigError, validate
 
-    for env in ("mix",):
-        with pytest.raises(ConfigError, match="use world=highway_env"):
-            validate(compose_cfg("world=torch", f"env={env}"))
+    with pytest.raises(ConfigError, match="use world=highway_env"):  # a scenario of highway-env's it does not model
+        validate(compose_cfg("world=torch", "env.name=racetrack"))
     with pytest.raises(ConfigError, match="world.batch"):
         validate(compose_cfg("world=torch", "world.batch=0"))
     validate(compose_cfg("world=torch"))

@@ -21,6 +21,7 @@ import time
 
 from forsim.bench.common import set_threads
 from forsim.config import compose
+from forsim.envs.coverage import COVERED
 
 HELP = "batched torch world against highway-env: decision steps/s at several E, closed-loop episodes/s"
 
@@ -34,8 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="small", help="model config choice of the closed-loop planner")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--env", default="highway", choices=("highway", "merge"), help="the scenario (one the batched "
-                   "world covers)")
+    p.add_argument("--env", default="highway", choices=COVERED, help="the scenario (one the batched world covers)")
     p.add_argument("--seed", type=int, default=0)
 
 

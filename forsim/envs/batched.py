@@ -66,11 +66,13 @@ class BatchedCBVSelector:
         return freed
 
     def fill(self, xy: torch.Tensor, vel: torch.Tensor, ref_yaw: torch.Tensor, available: torch.Tensor,
-             skip: torch.Tensor, paths: torch.Tensor | None = None, path_step: float = PATH_STEP) -> torch.Tensor:
+             skip: torch.Tensor, paths: torch.Tensor | None = None, path_step: float = PATH_STEP,
+             routes: torch.Tensor | None = None) -> torch.Tensor:
         """Give the free slots (but ``skip [E, n]``) to the most critical eligible vehicles not yet held, lowest
         free slot first. ``xy, vel [E, N, 2]``; ``ref_yaw [E]`` the heading of the AV's lane; ``available [E, N]``
         (background, not crashed, on the road); at junctions ``paths [E, N, K, 2]`` every vehicle's path along its
-        route (the AV's first), points ``path_step`` [s] apart (``TorchWorld.route_paths``). Returns ``slots``."""
+        route (the AV's first), points ``path_step`` [s] apart (``TorchWorld.route_paths``), read in the worlds
+        ``routes [E]`` (default all; ``env=mix``: the junctions). Returns ``slots``."""
         E, N = available.shape
         rel, rel_vel = xy - xy[:, :1], vel - vel[:, :1]
         c, s = torch.cos(ref_yaw)[:, None], torch.sin(ref_yaw)[:, None]
@@ -79,21 +81,23 @@ class BatchedCBVSelector:
         adjacent = ~same & (lat.abs() < 1.5 * self.lane_width)
         near = torch.hypot(lon, lat) <= self.radius
         ok = available & near & ((same & (lon > 0)) | adjacent)
+        along = None if paths is None else (torch.ones_like(ref_yaw, dtype=torch.bool) if routes is None
+                                            else routes)[:, None]  # [E, 1]
         if paths is not None:  # CBVSelector.fill's junction rule: routes that meet, not from behind in the AV's lane
             av_path = paths[:, :1]  # [E, 1, K, 2]
             meet = (paths[:, :, :, None] - av_path[:, :, None]).norm(dim=-1).amin((2, 3)) < CONFLICT_RADIUS
-            ok |= available & near & ~(same & (lon <= 0)) & meet
+            ok |= along & available & near & ~(same & (lon <= 0)) & meet
         held = torch.zeros(E, N + 1, dtype=torch.bool, device=ok.device)
         held.scatter_(1, torch.where(self.slots >= 0, self.slots, N), True)
         ok &= ~held[:, :N]
-        if paths is None:
-            vv = (rel_vel * rel_vel).sum(-1)
-            t_ca = (-(rel * rel_vel).sum(-1) / vv.clamp(min=1e-9)).clamp(0.0, self.horizon)
-            d_ca = (rel + rel_vel * t_ca[..., None]).norm(dim=-1)
-        else:  # path_criticality: the closest approach along the paths, and its time
+        vv = (rel_vel * rel_vel).sum(-1)
+        t_ca = (-(rel * rel_vel).sum(-1) / vv.clamp(min=1e-9)).clamp(0.0, self.horizon)
+        d_ca = (rel + rel_vel * t_ca[..., None]).norm(dim=-1)
+        if paths is not None:  # path_criticality: the closest approach along the paths, and its time
             gap = (paths - av_path).norm(dim=-1)  # [E, N, K]
-            d_ca, k = gap.min(-1)
-            t_ca = k.to(gap.dtype) * path_step
+            d_path, k = gap.min(-1)
+            d_ca = torch.where(along, d_path.to(d_ca.dtype), d_ca)
+            t_ca = torch.where(along, k.to(t_ca.dtype) * path_step, t_ca)
         score = torch.where(ok, torch.exp(-d_ca / self.dist_scale - t_ca / self.time_scale), -1.0)
         ranked = torch.sort(-score.double(), dim=1, stable=True).indices  # most critical first
         n_ok = ok.sum(1, keepdim=True)
@@ -116,7 +120,8 @@ def make_batched_env(cfg, batch: int | None = None, **kwargs) -> BatchedTrafficE
 
     check(torch_world_problems(cfg.world))
     keys = OmegaConf.to_container(cfg.env, resolve=True)
-    keys.pop("_target_", None)
+    for hydra_key in ("_target_", "_recursive_"):
+        keys.pop(hydra_key, None)
     keys.update(env_args(cfg, **kwargs))
     return BatchedTrafficEnv(**keys, batch=int(cfg.world.batch if batch is None else batch),
                              device=str(cfg.get("device", "cpu")), dtype=DTYPES[cfg.world.dtype])
@@ -151,17 +156,18 @@ class BatchedTrafficEnv(EnvBase):
                  dtype: torch.dtype = torch.float32, world: TorchWorld | None = None):
         self._args = {k: v for k, v in locals().items() if k not in ("self", "__class__", "batch", "world")}
         check(env_problems(dict(dt=dt, decision_period=decision_period, duration=duration, n_cbv=n_cbv,
-                                cbv_radius=cbv_radius, cbv_release_radius=cbv_release_radius, scene=scene)))
+                                cbv_radius=cbv_radius, cbv_release_radius=cbv_release_radius, scene=scene, mix=mix,
+                                scenarios=scenarios)))
         super().__init__(batch_size=torch.Size([batch]), device=device)
-        if mix is not None:
-            raise ValueError("world=torch models env=highway, not env=mix (its junctions stay with highway-env): "
-                             "use world=highway_env for it")
         if cbv_control not in BATCHED_CONTROLS:
             raise ValueError(f"cbv_control={cbv_control!r}: one of {BATCHED_CONTROLS}")
         self.cbv_control, self.name, self.cbv_routes = cbv_control, name or scenario, bool(cbv_routes)
         self.control_limits = torch.tensor([float(x) for x in control_limits], dtype=dtype, device=device)
         env_cfg = {"name": self.name, "scenario": scenario, "dt": dt, "decision_period": decision_period,
-                   "duration": duration, "highway": to_plain(highway or {}), "scene": to_plain(scene)}
+                   "duration": duration, "highway": to_plain(highway or {}), "scene": to_plain(scene),
+                   "cbv_routes": bool(cbv_routes)}
+        if mix is not None:  # env=mix: each world plays the scenario its episode's seed draws (forsim.envs.mix)
+            env_cfg.update(mix=to_plain(mix), scenarios=to_plain(scenarios))
         self.E, self.n_cbv, self.horizon, self.dt = int(batch), int(n_cbv), int(horizon), float(dt)
         self.reward_model = reward
         if world is not None and world.E != self.E:
@@ -403,8 +409,10 @@ class BatchedTrafficEnv(EnvBase):
         available = t.alive & ~t.crashed & on_road
         available[:, 0] = False
         skip = freed if worlds is None else freed | ~worlds[:, None]
-        paths = self.world.route_paths(self.selector.horizon, PATH_STEP, MIN_PATH_SPEED) if self.cbv_routes else None
-        slots = self.selector.fill(xy, vel, ref_yaw, available, skip, paths)
+        routes = self.world.cbv_routes()  # [E]: the worlds whose scenario picks CBVs along the routes
+        paths = self.world.route_paths(self.selector.horizon, PATH_STEP, MIN_PATH_SPEED) if bool(routes.any()) \
+            else None
+        slots = self.selector.fill(xy, vel, ref_yaw, available, skip, paths, routes=routes)
         self._ctrl = self.pid.reset(self._ctrl, slots != before)  # a new vehicle in a slot: a fresh controller
         return freed
 

@@ -223,6 +223,44 @@ def road_arrays(scenario: str, config: Mapping, slots: int | None = None,
 
 
 @functools.lru_cache(maxsize=256)
+def _padded_road(scenario: str, key: tuple, slots: int, points: int, obstacles: int) -> dict[str, np.ndarray]:
+    from forsim.sim.road import pad_arrays
+
+    return pad_arrays(_road_arrays(scenario, key, slots, points), slots, points, slots, obstacles)
+
+
+class _Kind:
+    """One scenario a :class:`TorchWorld` plays (``env=mix``: each of its own, ``forsim.envs.mix``): its name, its
+    highway-env ``config``, the driving logs' road draws (``road_spec``), the episode length ``duration`` [s], the lane
+    export's ``spacing`` [m], ``crop_back`` [m] and ``points``, ``cbv_routes`` and the ``largest`` road any episode
+    may draw (which sizes the worlds)."""
+
+    def __init__(self, name: str, cfg: Mapping, road_spec: Mapping, duration: float | None):
+        from forsim.envs.world import lane_points
+
+        check_covered(name)
+        self.name, self.road_spec = name, dict(road_spec)
+        self.config = dict(cfg.get("highway") or {})
+        self.duration = float(cfg["duration"] if duration is None else duration)
+        scene = cfg["scene"]
+        self.spacing, self.crop_back = float(scene["lane_spacing"]), float(scene["crop_back"])
+        self.points = lane_points(scene)
+        self.cbv_routes = bool(cfg.get("cbv_routes", False))
+        largest = {**self.config, **{k: _largest(v) for k, v in self.road_spec.items()}}
+        for key in ("lanes_count", "vehicles_count", "roundabout_lanes", "initial_vehicle_count"):
+            if key in largest:
+                largest[key] = int(largest[key])
+        self.largest = largest
+
+    def capacity(self, decisions: int) -> int:
+        """The vehicle slots an episode of at most ``decisions`` decision steps needs: the AV and the spawned ones
+        (the intersection's arrivals each keep a slot of their own)."""
+        if self.name == "intersection":
+            return int(self.largest["initial_vehicle_count"]) + 1 + decisions
+        return int(self.largest.get("vehicles_count", 0)) + EXTRA_VEHICLES[self.name]
+
+
+@functools.lru_cache(maxsize=256)
 def _scene_topology(scenario: str, key: tuple, slots: int) -> dict[str, np.ndarray]:
     """The lane topology the Scene exports, computed by ``World``'s lane map itself (``_LaneMap._successor`` and
     ``_branches``, one implementation): ``successor [slots]`` (no U-turn successors) and ``branches [slots,
@@ -650,40 +688,39 @@ class TorchWorld:
     def __init__(self, env_cfg: Any, batch: int, device: torch.device | str = "cpu",
                  dtype: torch.dtype = torch.float32, duration: float | None = None, pad_points: int | None = None,
                  domain: Mapping | None = None, max_frames: int | None = None):
-        from forsim.envs.world import _road_spec, lane_points
+        from forsim.envs.mix import is_mix, scenario_configs, scene_shape, weights_of
+        from forsim.envs.world import _road_spec
 
         check(torch_world_problems({"batch": batch, "dtype": DTYPE_NAME.get(dtype, str(dtype))}))
         cfg = to_plain(env_cfg)
-        self.scenario = str(cfg.get("name") or cfg["scenario"])
-        check_covered(self.scenario)
-        self.config = dict(cfg.get("highway") or {})
         domain = to_plain(domain) if domain is not None else {}
-        self.road_spec, self.driver_spec = _road_spec(domain, self.scenario) or {}, domain.get("drivers")
+        self.driver_spec = domain.get("drivers")
         self.E, self.device, self.dtype = int(batch), torch.device(device), dtype
         self.dt = float(cfg["dt"])
         self.frames_per_decision = round(float(cfg["decision_period"]) / self.dt)
-        self.duration = float(cfg["duration"] if duration is None else duration)
         scene = cfg["scene"]
         self.max_agents, self.history, self.max_lanes = int(scene["max_agents"]), int(scene["history"]), \
             int(scene["max_lanes"])
-        self.spacing, self.crop_back = float(scene["lane_spacing"]), float(scene["crop_back"])
-        self.points = lane_points(scene)
-        self.pad_points = self.points if pad_points is None else int(pad_points)
-        # The largest road any episode may draw fixes the lane slots and table points of every world's road.
-        largest = {**self.config, **{k: _largest(v) for k, v in self.road_spec.items()}}
-        for key in ("lanes_count", "vehicles_count", "roundabout_lanes", "initial_vehicle_count"):
-            if key in largest:
-                largest[key] = int(largest[key])
-        biggest = road_arrays(self.scenario, largest)
-        # One table point more than the largest road's: a lane's length from its drawn end points may round just
-        # past a whole number of CURVED_SAMPLE_STEPs (80.00000000000001 m), which takes one point more.
-        self.lane_slots, self.table_points = int(biggest["valid"].sum()), biggest["arc_s"].shape[1] + 1
-        biggest = road_arrays(self.scenario, largest, self.lane_slots, self.table_points)
-        frames = round(self.duration / self.dt) + 1 if max_frames is None else int(max_frames)
-        self.capacity = int(largest.get("vehicles_count", 0)) + EXTRA_VEHICLES[self.scenario]
-        if self.scenario == "intersection":  # every vehicle of the episode keeps its own slot (its id)
-            self.capacity = int(largest["initial_vehicle_count"]) + 1 + frames // self.frames_per_decision
-        self.route_length = ROUTE_EDGES if self.scenario in ROUTED else 0  # R: no routes on the highway, the merge
+        # One kind per scenario: env=mix has each of its own (forsim.envs.mix), drawn per episode by the seed
+        self.mix = weights_of(cfg) if is_mix(cfg) else None
+        configs = scenario_configs(cfg) if self.mix else {str(cfg.get("name") or cfg["scenario"]): cfg}
+        self.kinds = [_Kind(name, c, _road_spec(domain, name) or {}, duration) for name, c in configs.items()]
+        self.kind_index = {k.name: i for i, k in enumerate(self.kinds)}
+        self.pad_points = (scene_shape(cfg)[3] if self.mix else self.kinds[0].points) if pad_points is None \
+            else int(pad_points)
+        # The largest road any episode may draw fixes the lane slots, table points and obstacles of every world's
+        # road. One table point more than the largest road's: a lane's length from its drawn end points may round
+        # just past a whole number of CURVED_SAMPLE_STEPs (80.00000000000001 m), which takes one point more.
+        biggest = [road_arrays(k.name, k.largest) for k in self.kinds]
+        self.lane_slots = max(int(b["valid"].sum()) for b in biggest)
+        self.table_points = max(b["arc_s"].shape[1] for b in biggest) + 1
+        self.obstacles = max(len(b["obstacle_valid"]) for b in biggest)
+        frames = round(max(k.duration for k in self.kinds) / self.dt) + 1 if max_frames is None else int(max_frames)
+        self.capacity = max(k.capacity(frames // self.frames_per_decision) for k in self.kinds)
+        routed = [k for k in self.kinds if k.name in ROUTED]
+        self.route_length = ROUTE_EDGES if routed else 0  # R: no routes on the highway, the merge
+        nodes = max((len(routing(k.name, k.largest).nodes) for k in routed), default=0)
+        edges = max((len(routing(k.name, k.largest).edges) for k in routed), default=0)
         E, N = self.E, self.capacity
         zeros = torch.zeros(E, N, dtype=dtype, device=self.device)
         lanes0 = torch.zeros(E, N, dtype=torch.int64, device=self.device)
@@ -704,10 +741,8 @@ class TorchWorld:
         # where each vehicle's route leads (plan_route_to's destination node, -1: none) and every world's
         # shortest paths between nodes (:func:`routing`), for the route planned again when a CBV is handed back
         self.destination = torch.full_like(lanes0, -1)
-        nodes = len(routing(self.scenario, largest).nodes) if self.route_length else 0
         self.paths = torch.full((E, nodes, nodes, max(self.route_length - 1, 0)), -1, dtype=torch.int64,
                                 device=self.device)
-        edges = len(routing(self.scenario, largest).edges) if self.route_length else 0
         self.edge_end = torch.zeros(E, edges, dtype=torch.int64, device=self.device)  # each road's end node
         # RegulatedRoad: who yields now, and the road steps since the road was made (its REGULATION_FREQUENCY
         # counter, the intersection's 3 s before the AV included); the next vehicle slot (= id) of an arrival
@@ -721,12 +756,19 @@ class TorchWorld:
         self._domain_rngs: list[np.random.Generator | None] = [None] * E
         self._configs: list[dict | None] = [None] * E  # each world's highway-env config (its episode's road draws)
         # the intersection's exit lanes (IntersectionEnv._clear_vehicles' is_leaving: "il" -> "o" roads)
-        self.exit_lane = torch.as_tensor(_exit_lanes(self.scenario, largest, self.lane_slots),
-                                         device=self.device).expand(E, -1).clone()
+        self.exit_lane = torch.zeros(E, self.lane_slots, dtype=torch.bool, device=self.device)
+        # each world's kind (its episode's scenario) and what the kind fixes per world: the episode length [s],
+        # the lane export's spacing [m], crop behind the AV [m] and points
+        self.kind = torch.zeros(E, dtype=torch.int64, device=self.device)
+        first = self.kinds[0]
+        self.duration = torch.full((E,), first.duration, dtype=torch.float64, device=self.device)
+        self.spacing = torch.full((E,), first.spacing, dtype=torch.float64, device=self.device)
+        self.crop_back = torch.full((E,), first.crop_back, dtype=torch.float64, device=self.device)
+        self.points = torch.full((E,), first.points, dtype=torch.int64, device=self.device)
         # the Scene's lane topology (_scene_topology): successors without U-turns, the other branches
         self.scene_successor = torch.full((E, self.lane_slots), -1, dtype=torch.int64, device=self.device)
         self.scene_branches = torch.full((E, self.lane_slots, MAX_BRANCHES), -1, dtype=torch.int64, device=self.device)
-        self.road = road_from_arrays([biggest] * E, dtype, self.device)
+        self.road = road_from_arrays([self._road_of(first.name, first.largest)] * E, dtype, self.device)
         self.frame = torch.zeros(E, dtype=torch.int64, device=self.device)
         self.seeds = torch.full((E,), -1, dtype=torch.int64, device=self.device)
         self.overridden = false.clone()
@@ -746,16 +788,19 @@ class TorchWorld:
             raise ValueError(f"reset: {len(seeds)} seeds for {len(envs)} worlds")
         if not len(seeds):
             return
-        drawn, roads, configs, topologies, domain_rngs = [], [], [], [], []
+        drawn, roads, configs, topologies, domain_rngs, kinds = [], [], [], [], [], []
         for seed in seeds:
             # World.reset's order of draws: the road (the domain's stream), highway-env's spawn, the drivers
+            kind = self.kind_of(seed)
+            k = self.kinds[kind]
             rng = np.random.default_rng(seed)
-            config = {**self.config, **{key: draw(spec, rng) for key, spec in self.road_spec.items()}}
+            config = {**k.config, **{key: draw(spec, rng) for key, spec in k.road_spec.items()}}
+            kinds.append(kind)
             configs.append(config)
             domain_rngs.append(rng)
-            drawn.append(SPAWN[self.scenario](seed, config, self.capacity))
-            roads.append(road_arrays(self.scenario, config, self.lane_slots, self.table_points))
-            topologies.append(_scene_topology(self.scenario, _config_key(config), self.lane_slots))
+            drawn.append(self._complete(SPAWN[k.name](seed, config, self.capacity)))
+            roads.append(self._road_of(k.name, config))
+            topologies.append(_scene_topology(k.name, _config_key(config), self.lane_slots))
         arrays = [k for k in drawn[0] if isinstance(drawn[0][k], np.ndarray)]
         stacked = {k: torch.as_tensor(np.stack([d[k] for d in drawn]), device=self.device) for k in arrays}
         envs = envs.to(self.device)
@@ -783,10 +828,18 @@ class TorchWorld:
             t.route_lane[envs] = stacked["route_lane"]
             t.route_head[envs] = 0
             self.destination[envs] = stacked["destination"]
-            self.paths[envs] = torch.as_tensor(np.stack([routing(self.scenario, c).paths for c in configs]),
+            paths, ends = zip(*(self._routes_of(self.kinds[kind].name, c) for kind, c in zip(kinds, configs,
+                                                                                              strict=True)),
+                              strict=True)
+            self.paths[envs] = torch.as_tensor(np.stack(paths), device=self.device)
+            self.edge_end[envs] = torch.as_tensor(np.stack(ends), device=self.device)
+        self.kind[envs] = torch.as_tensor(kinds, device=self.device)
+        for name in ("duration", "spacing", "crop_back", "points"):
+            getattr(self, name)[envs] = torch.as_tensor([getattr(self.kinds[kind], name) for kind in kinds],
+                                                        dtype=getattr(self, name).dtype, device=self.device)
+        self.exit_lane[envs] = torch.as_tensor(np.stack([_exit_lanes(self.kinds[kind].name, c, self.lane_slots)
+                                                         for kind, c in zip(kinds, configs, strict=True)]),
                                                device=self.device)
-            self.edge_end[envs] = torch.as_tensor(np.stack([routing(self.scenario, c).edge_end for c in configs]),
-                                                  device=self.device)
         for name in ("acc", "steer"):
             getattr(t, name)[envs] = 0.0
         for name in ("crashed", "has_impact"):
@@ -801,8 +854,9 @@ class TorchWorld:
         self.next_slot[envs] = stacked["alive"].sum(1)
         self.road_steps[envs] = 0
         self.order[envs] = torch.arange(self.capacity, dtype=self.order.dtype, device=self.device)
-        if self.scenario == "intersection":
-            self._warm_up(envs, configs)
+        junction = [i for i, kind in enumerate(kinds) if self.kinds[kind].name == "intersection"]
+        if junction:
+            self._warm_up(envs[junction], [configs[i] for i in junction])
         if self.drivers is not None:
             # World draws the drivers in road.vehicles order (the intersection's AV after the reset's vehicles)
             slots = [self.order[e].argsort()[:int(self.next_slot[e])] for e in envs.tolist()]
@@ -817,10 +871,68 @@ class TorchWorld:
         self._hist_valid[:, envs] = False
         self._record(envs)
 
+    def kind_of(self, seed: int) -> int:
+        """The kind (``self.kinds`` index) the episode of highway-env seed ``seed`` plays: under ``env=mix`` the
+        scenario ``forsim.envs.mix.scenario_of`` draws for it, as ``MixedWorld``."""
+        if self.mix is None:
+            return 0
+        from forsim.envs.mix import scenario_of
+
+        return self.kind_index[scenario_of(seed, self.mix)]
+
+    @property
+    def scenario(self) -> str:
+        """The scenario's name (``env=mix``: ``mix``; :meth:`scenario_names` names each world's)."""
+        return "mix" if self.mix is not None else self.kinds[0].name
+
+    def scenario_names(self) -> list[str]:
+        """``[E]`` each world's scenario (its current episode's)."""
+        return [self.kinds[k].name for k in self.kind.tolist()]
+
+    def cbv_routes(self) -> torch.Tensor:
+        """``[E]`` bool: the worlds whose scenario chooses CBVs by conflicts along routes (``cbv_routes``)."""
+        flags = torch.tensor([k.cbv_routes for k in self.kinds], device=self.device)
+        return flags[self.kind]
+
+    def kind_mask(self, name: str) -> torch.Tensor:
+        """``[E]`` bool: the worlds playing scenario ``name`` now."""
+        k = self.kind_index.get(name)
+        return torch.zeros_like(self.frame, dtype=torch.bool) if k is None else self.kind == k
+
+    def _complete(self, drawn: dict) -> dict:
+        """A spawn's arrays with every field the worlds keep: a route of ``route_length`` roads (-1 pads), no
+        destination, and the class's IDM constants where the scenario sets none (a world plays another scenario
+        in its next episode)."""
+        N, R = self.capacity, self.route_length
+        route = drawn.get("route", np.zeros((N, 0), dtype=np.int64))
+        out = {**drawn, "route": np.concatenate([route, np.full((N, R - route.shape[1]), -1, dtype=np.int64)], 1)}
+        out.setdefault("route_lane", np.full(N, -1, dtype=np.int64))
+        out.setdefault("destination", np.full(N, -1, dtype=np.int64))
+        for name in DRIVER_FIELDS:
+            out.setdefault(name, np.full(N, DEFAULT_DRIVER[name]))
+        return out
+
+    def _road_of(self, scenario: str, config: Mapping) -> dict[str, np.ndarray]:
+        """The road arrays of ``scenario`` on ``config`` in this world's sizes (lane slots, table points, obstacles)."""
+        return _padded_road(scenario, _config_key(config), self.lane_slots, self.table_points, self.obstacles)
+
+    def _routes_of(self, scenario: str, config: Mapping) -> tuple[np.ndarray, np.ndarray]:
+        """``(paths [Nd, Nd, R - 1], edge_end [Ed])`` of :func:`routing` padded to this world's sizes (none on a
+        road without routes)."""
+        paths = np.full(tuple(self.paths.shape[1:]), -1, dtype=np.int64)
+        ends = np.zeros(self.edge_end.shape[1], dtype=np.int64)
+        if scenario in ROUTED:
+            routes = routing(scenario, config)
+            n, m = len(routes.nodes), len(routes.edges)
+            paths[:n, :n] = routes.paths
+            ends[:m] = routes.edge_end
+        return paths, ends
+
     # Per-world state, world dim first (the history ring buffers' world dim is their second): what
     # :meth:`clone` indexes. The rest of the object (config, sizes) is shared by every world.
     STATE = ("traffic", "road", "frame", "seeds", "overridden", "destination", "paths", "edge_end", "scene_successor",
-             "scene_branches", "yielding", "next_slot", "road_steps", "exit_lane", "order")
+             "scene_branches", "yielding", "next_slot", "road_steps", "exit_lane", "order", "kind", "duration",
+             "spacing", "crop_back", "points")
     # Host state per world (lists over worlds, copied by clone): the intersection's spawn generator (highway-env's
     # np_random, on after reset), the driving logs' domain generator (the drivers of arrivals)
     HOST = ("_spawn_rngs", "_domain_rngs", "_configs")
@@ -900,7 +1012,7 @@ class TorchWorld:
     @property
     def done(self) -> torch.Tensor:
         """``[E]`` bool: the episode is over (``duration`` reached, the AV crashed or off the road)."""
-        return (self.frame >= round(self.duration / self.dt)) | self.traffic.crashed[:, 0] | ~self.av_on_road()
+        return (self.frame >= torch.round(self.duration / self.dt)) | self.traffic.crashed[:, 0] | ~self.av_on_road()
 
     def step_frame(self, acc: torch.Tensor | None = None, steer: torch.Tensor | None = None,
                    override: torch.Tensor | None = None) -> None:
@@ -913,8 +1025,8 @@ class TorchWorld:
         """
         self._physics(acc, steer, override)
         self.frame += 1
-        if self.scenario == "intersection":
-            self._between_decisions(self.frame % self.frames_per_decision == 0)
+        if "intersection" in self.kind_index:
+            self._between_decisions((self.frame % self.frames_per_decision == 0) & self.kind_mask("intersection"))
         self._record()
 
     def _physics(self, acc: torch.Tensor | None = None, steer: torch.Tensor | None = None,
@@ -940,11 +1052,12 @@ class TorchWorld:
             new_acc = torch.where(override, acc.to(self.dtype), new_acc)
             new_steer = torch.where(override, steer.to(self.dtype), new_steer)
         self.road_steps += 1
-        if self.scenario == "intersection":  # RegulatedRoad.step: the rules, then Road.step
-            due = self.road_steps % regulation_period(self.dt) == 0
+        junction = "intersection" in self.kind_index
+        if junction:  # RegulatedRoad.step: the rules, then Road.step
+            due = (self.road_steps % regulation_period(self.dt) == 0) & self.kind_mask("intersection")
             if bool(due.any()):
                 t.target_speed, self.yielding = enforce_road_rules(t, self.road, self.yielding, due, self.order)
-        order = self.order if self.scenario == "intersection" else None  # elsewhere the AV comes first
+        order = self.order if junction else None  # elsewhere the AV comes first
         self.traffic = advance(t, self.road, new_acc, new_steer, self.dt, order)
         self.overridden = override
 
@@ -1199,17 +1312,19 @@ class TorchWorld:
         by arc length in its centre-line table), and ``remap [E, La + 1]``: each lane slot's index in the Scene
         (-1 if not kept; the last entry maps -1)."""
         road, t = self.road, self.traffic
-        E, La, L, P, own = self.E, self.lane_slots, self.max_lanes, self.pad_points, self.points
+        E, La, L, P, own = self.E, self.lane_slots, self.max_lanes, self.pad_points, int(self.points.max())
         dev = self.device
         lon, lat = lane_frame(road, t.xy[:, :1])  # [E, 1, La]: the AV on every lane
         lon, lat = lon[:, 0].double(), lat[:, 0].double()
         distance = lane_distance(road, lon[:, None], lat[:, None])[:, 0]
-        grid = self.spacing * torch.arange(own, device=dev, dtype=torch.float64)
+        spacing = self.spacing[:, None, None]  # [E, 1, 1]: each world's scenario's own export
+        grid = spacing * torch.arange(own, device=dev, dtype=torch.float64)  # [E, 1, own]
         s_av = arc_length_at(road, lon.to(road.length.dtype)).double()
-        s = (s_av - self.crop_back)[..., None] + grid  # [E, La, own]
+        s = (s_av - self.crop_back[:, None])[..., None] + grid  # [E, La, own]
         length = road.arc_length.double()[..., None]
-        eps = 1e-3 * self.spacing
-        point_ok = (s + self.spacing > eps) & (s - self.spacing < length - eps)
+        eps = 1e-3 * spacing
+        point_ok = (s + spacing > eps) & (s - spacing < length - eps) \
+            & (torch.arange(own, device=dev) < self.points[:, None, None])
         s = torch.minimum(s.clamp(min=0.0), length)
         xy = centre_points(road, s.to(road.arc_s.dtype)).double()  # [E, La, own, 2]
         candidate = (point_ok.sum(-1) >= 2) & road.valid
@@ -1266,6 +1381,9 @@ def import_vehicles(torch_world: TorchWorld, env: int, vehicles: Sequence, keys:
     index = {tuple(k): j for j, k in enumerate(keys)}
     t = torch_world.traffic
     t.alive[env] = False
+    torch_world.order[env] = torch.arange(torch_world.capacity, dtype=torch_world.order.dtype)
+    torch_world.next_slot[env] = max((k if ids is None else int(ids[k])) for k in range(len(vehicles))) + 1 \
+        if len(vehicles) else 0
     for k, v in enumerate(vehicles):
         n = k if ids is None else int(ids[k])
         t.alive[env, n] = True
@@ -1291,7 +1409,8 @@ def import_vehicles(torch_world: TorchWorld, env: int, vehicles: Sequence, keys:
 def _import_route(torch_world: TorchWorld, env: int, n: int, route: Sequence[tuple]) -> None:
     """A highway-env ``vehicle.route`` (what is left of it: ``route[0]`` is the head) as vehicle ``n``'s route."""
     t = torch_world.traffic
-    routes = routing(torch_world.scenario, torch_world.config)
+    kind = torch_world.kinds[int(torch_world.kind[env])]
+    routes = routing(kind.name, torch_world._configs[env] or kind.config)
     t.route[env, n] = -1
     t.route[env, n, :len(route)] = torch.as_tensor([routes.edge_index[tuple(r[:2])] for r in route], dtype=torch.int64)
     t.route_head[env, n] = 0
@@ -1303,6 +1422,7 @@ def import_highway_env(world, torch_world: TorchWorld, env: int = 0) -> None:
     """Copy the current state of a highway-env ``World`` (``forsim.envs.world``) into world ``env`` of
     ``torch_world`` (:func:`import_vehicles`, slot = the vehicle's id), with its frame count and history."""
     import_vehicles(torch_world, env, world.vehicles, world._map.keys, ids=[world._id(v) for v in world.vehicles])
+    torch_world.next_slot[env] = world._next_id
     torch_world.frame[env] = world.frame
     n = min(world._hist.shape[1], torch_world.capacity)
     torch_world._hist[:, env] = 0.0
