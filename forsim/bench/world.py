@@ -35,7 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="small", help="model config choice of the closed-loop planner")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--env", default="highway", choices=COVERED, help="the scenario (one the batched world covers)")
+    p.add_argument("--env", default="highway", choices=[c for c in COVERED if c != "mix"],
+                   help="the scenario (one the batched world covers)")
     p.add_argument("--seed", type=int, default=0)
 
 

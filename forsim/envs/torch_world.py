@@ -480,17 +480,32 @@ def _spawn_vehicle(rng: np.random.Generator, network, routes: types.SimpleNamesp
     lon = longitudinal + INTERSECTION_SPAWN_LON + rng.normal() * position_deviation
     speed = INTERSECTION_SPAWN_SPEED + rng.normal() * speed_deviation
     xy, yaw = lane.position(lon, 0.0), lane.heading_at(lon)
-    if any(np.linalg.norm(np.asarray(p) - xy) < INTERSECTION_SPAWN_CLEARANCE for p in placed):
+    placed = np.asarray(placed, dtype=np.float64).reshape(-1, 2)
+    if len(placed) and bool((np.linalg.norm(placed - xy, axis=1) < INTERSECTION_SPAWN_CLEARANCE).any()):
         return None
-    out = _planned(network, routes, xy, yaw, f"o{route[1]}")
+    out = _planned(network, routes, xy, yaw, f"o{route[1]}", (f"o{route[0]}", f"ir{route[0]}", 0), lon)
     out.update(speed=speed, target_speed=speed, delta=rng.uniform(*DELTA_RANGE))
     return out
 
 
-def _planned(network, routes: types.SimpleNamespace, xy: np.ndarray, yaw: float, destination: str) -> dict:
+def _spawn_probability(config: Mapping) -> float:
+    """The intersection's ``spawn_probability`` of ``config`` (over ``IntersectionEnv``'s default)."""
+    return _spawn_probability_of(_config_key(config))
+
+
+@functools.lru_cache(maxsize=256)
+def _spawn_probability_of(key: tuple) -> float:
+    return float(intersection_config(dict(key))["spawn_probability"])
+
+
+def _planned(network, routes: types.SimpleNamespace, xy: np.ndarray, yaw: float, destination: str,
+             lane: tuple | None = None, lon: float | None = None) -> dict:
     """A vehicle made at ``xy``, heading ``yaw`` (its lane the closest, ``Vehicle.__init__``), with
-    ``plan_route_to(destination)``'s route."""
-    key = tuple(network.get_closest_lane_index(xy, yaw))
+    ``plan_route_to(destination)``'s route. Made on the straight ``lane`` at ``lon`` within it, the closest is that
+    lane (distance and heading difference 0), which spares highway-env's search over every lane."""
+    within = lane is not None and type(network.get_lane(lane)).__name__ == "StraightLane" \
+        and 0.0 <= lon <= network.get_lane(lane).length
+    key = tuple(lane) if within else tuple(network.get_closest_lane_index(xy, yaw))
     arrays = _empty_spawn(1, ROUTE_EDGES)
     arrays["destination"] = np.full(1, -1, dtype=np.int64)
     _plan(arrays, 0, routes, key, destination)
@@ -1105,26 +1120,35 @@ class TorchWorld:
             self.order[e, 0] = count - 0.5
 
     def _arrive(self, e: int, n: int, vehicle: dict) -> None:
-        """Put ``vehicle`` (:func:`_spawn_vehicle`'s dict) in slot ``n`` of world ``e``: a new ``IDMVehicle`` made
-        on its lane, with the intersection's IDM constants, its route and exponent."""
-        t = self.traffic
-        values = {"x": vehicle["xy"][0], "y": vehicle["xy"][1], "yaw": vehicle["yaw"], "speed": vehicle["speed"],
-                  "acc": 0.0, "steer": 0.0, "target_speed": vehicle["target_speed"],
-                  "timer": ((vehicle["xy"][0] + vehicle["xy"][1]) * np.pi) % LANE_CHANGE_DELAY,
-                  **{**DEFAULT_DRIVER, **JUNCTION_DRIVER, "delta": vehicle["delta"]}}
-        for name, value in values.items():
-            getattr(t, name)[e, n] = float(value)
-        for name, value in (("lane", vehicle["lane"]), ("target_lane", vehicle["lane"]), ("route_head", 0),
-                            ("route_lane", vehicle["route_lane"])):
-            getattr(t, name)[e, n] = int(value)
-        t.route[e, n] = torch.as_tensor(vehicle["route"], dtype=torch.int64, device=self.device)
-        for name in ("crashed", "has_impact"):
-            getattr(t, name)[e, n] = False
-        t.impact[e, n] = 0.0
-        t.alive[e, n] = True
-        self.yielding[e, n] = False
-        self.overridden[e, n] = False
-        self.destination[e, n] = int(vehicle["destination"])
+        """Put ``vehicle`` (:func:`_spawn_vehicle`'s dict) in slot ``n`` of world ``e`` (:meth:`_arrive_all`)."""
+        self._arrive_all([e], [n], [vehicle])
+
+    def _arrive_all(self, worlds: list[int], slots: list[int], vehicles: list[dict]) -> None:
+        """Put each of ``vehicles`` (:func:`_spawn_vehicle`'s dicts) in slot ``slots[i]`` of world ``worlds[i]``: a
+        new ``IDMVehicle`` made on its lane, with the intersection's IDM constants, its route and exponent; one
+        write per field for all of them."""
+        if not vehicles:
+            return
+        t, dev = self.traffic, self.device
+        e = torch.as_tensor(worlds, dtype=torch.int64, device=dev)
+        n = torch.as_tensor(slots, dtype=torch.int64, device=dev)
+        xy = np.stack([v["xy"] for v in vehicles])
+        floats = {"x": xy[:, 0], "y": xy[:, 1], "yaw": [v["yaw"] for v in vehicles],
+                  "speed": [v["speed"] for v in vehicles], "acc": 0.0, "steer": 0.0,
+                  "target_speed": [v["target_speed"] for v in vehicles],
+                  "timer": ((xy[:, 0] + xy[:, 1]) * np.pi) % LANE_CHANGE_DELAY,
+                  **{**DEFAULT_DRIVER, **JUNCTION_DRIVER, "delta": [v["delta"] for v in vehicles]}}
+        for name, value in floats.items():
+            field = getattr(t, name)
+            field[e, n] = torch.as_tensor(np.broadcast_to(np.asarray(value, dtype=np.float64), (len(vehicles),)),
+                                          dtype=field.dtype, device=dev)
+        lanes = torch.as_tensor([v["lane"] for v in vehicles], dtype=torch.int64, device=dev)
+        t.lane[e, n], t.target_lane[e, n], t.route_head[e, n] = lanes, lanes, 0
+        t.route_lane[e, n] = torch.as_tensor([v["route_lane"] for v in vehicles], dtype=torch.int64, device=dev)
+        t.route[e, n] = torch.as_tensor(np.stack([v["route"] for v in vehicles]), dtype=torch.int64, device=dev)
+        t.crashed[e, n], t.has_impact[e, n], t.impact[e, n], t.alive[e, n] = False, False, 0.0, True
+        self.yielding[e, n], self.overridden[e, n] = False, False
+        self.destination[e, n] = torch.as_tensor([v["destination"] for v in vehicles], dtype=torch.int64, device=dev)
 
     def _between_decisions(self, due: torch.Tensor) -> None:
         """``IntersectionEnv.step``'s ``_clear_vehicles`` and ``_spawn_vehicle(spawn_probability)`` after each decision
@@ -1141,21 +1165,27 @@ class TorchWorld:
         leaving[:, 0] = False
         t.alive = t.alive & ~leaving
         xy, alive = t.xy.double().cpu().numpy(), t.alive.cpu().numpy()
+        next_slot = self.next_slot.tolist()
+        worlds, slots, arrivals = [], [], []
         for e in due.nonzero()[:, 0].tolist():
             config = self._configs[e]
             network, _ = scenario_road("intersection", config)
             vehicle = _spawn_vehicle(self._spawn_rngs[e], network, routing("intersection", config),
-                                     list(xy[e][alive[e]]), spawn_probability=float(
-                                         intersection_config(config)["spawn_probability"]))
+                                     xy[e][alive[e]], spawn_probability=_spawn_probability(config))
             if vehicle is None:
                 continue
-            n = int(self.next_slot[e])
+            n = next_slot[e]
             if n >= self.capacity:
                 raise RuntimeError(f"world {e}: an arrival finds all {self.capacity} vehicle slots used: the episode "
                                    "ran past the frames the world was built for (TorchWorld's max_frames)")
-            self._arrive(e, n, vehicle)
-            self.next_slot[e] = n + 1
-            if self.drivers is not None:
+            worlds.append(e)
+            slots.append(n)
+            arrivals.append(vehicle)
+        self._arrive_all(worlds, slots, arrivals)
+        if worlds:
+            self.next_slot[torch.as_tensor(worlds, device=self.device)] += 1
+        if self.drivers is not None:
+            for e, n in zip(worlds, slots, strict=True):
                 self.drivers.arrive(t, e, n, self.drivers.draw(self._domain_rngs[e], 1))
 
     def _plan_again(self, vehicles: torch.Tensor) -> None:

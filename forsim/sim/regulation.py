@@ -155,8 +155,8 @@ def conflicts(traffic: Traffic, road: Road, horizon: float = HORIZON, step: floa
     ``1.5 LENGTH x 0.9 WIDTH`` boxes at the predicted positions and headings (``has_corner_inside`` both ways,
     with highway-env's rotation, :func:`_corners_inside`). The verdict is symmetric in the pair.
 
-    The pairs within the pre-check's distance at some time are gathered (``nonzero``: a few of the ``E N (N - 1)
-    K / 2`` pair-times) and only those get the box test.
+    The pairs whose predicted paths' bounding boxes come within the pre-check's distance are gathered first, then
+    their pair-times within it (``nonzero``: a few of the ``E N (N - 1) K / 2``), and only those get the box test.
 
     Returns:
         ``[E, N, N]`` bool, symmetric, False on the diagonal and for padded slots.
@@ -166,12 +166,17 @@ def conflicts(traffic: Traffic, road: Road, horizon: float = HORIZON, step: floa
     xy, heading = predict_constant_speed(traffic, road, times)  # [E, N, K, 2], [E, N, K]
     first, second = torch.triu_indices(N, N, 1, device=xy.device)  # the P = N (N - 1) / 2 pairs i < j
     alive = traffic.alive[:, first] & traffic.alive[:, second]  # [E, P]
-    near = []
-    for k in range(xy.shape[2]):  # a time at once: [E, P] temporaries, not [E, P, K, 2]
-        x, y = xy[:, :, k, 0], xy[:, :, k, 1]
-        dx, dy = x[:, second] - x[:, first], y[:, second] - y[:, first]
-        near.append(torch.sqrt(dx * dx + dy * dy) <= CONFLICT_DISTANCE)
-    e, p, k = (torch.stack(near, -1) & alive[..., None]).nonzero(as_tuple=True)  # [E, P, K] -> Q pair-times
+    # Only pairs whose predicted paths' bounding boxes come within the pre-check's distance can pass it at some
+    # time (exact: a point pair within it lies in both boxes grown by it): a few of the E P pairs
+    low, high = xy.amin(2), xy.amax(2)  # [E, N, 2]
+    apart = ((low[:, first] - high[:, second]).amax(-1) > CONFLICT_DISTANCE) \
+        | ((low[:, second] - high[:, first]).amax(-1) > CONFLICT_DISTANCE)
+    e, p = (alive & ~apart).nonzero(as_tuple=True)  # [C] candidate pairs
+    i, j = first[p], second[p]
+    gap = xy[e, j] - xy[e, i]  # [C, K, 2]
+    near = torch.sqrt(gap[..., 0] * gap[..., 0] + gap[..., 1] * gap[..., 1]) <= CONFLICT_DISTANCE  # [C, K]
+    c, k = near.nonzero(as_tuple=True)  # -> Q pair-times
+    e, p = e[c], p[c]
     i, j = first[p], second[p]
     c1, c2 = xy[e, i, k], xy[e, j, k]  # [Q, 2]
     h1, h2 = heading[e, i, k], heading[e, j, k]  # [Q]
