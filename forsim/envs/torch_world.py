@@ -730,8 +730,11 @@ class TorchWorld:
         self.lane_slots = max(int(b["valid"].sum()) for b in biggest)
         self.table_points = max(b["arc_s"].shape[1] for b in biggest) + 1
         self.obstacles = max(len(b["obstacle_valid"]) for b in biggest)
-        frames = round(max(k.duration for k in self.kinds) / self.dt) + 1 if max_frames is None else int(max_frames)
-        self.capacity = max(k.capacity(frames // self.frames_per_decision) for k in self.kinds)
+        def frames_of(kind: _Kind) -> int:  # the frames an episode of the kind may run (its own duration)
+            return round(kind.duration / self.dt) + 1 if max_frames is None else int(max_frames)
+
+        frames = max(frames_of(k) for k in self.kinds)
+        self.capacity = max(k.capacity(frames_of(k) // self.frames_per_decision) for k in self.kinds)
         routed = [k for k in self.kinds if k.name in ROUTED]
         self.route_length = ROUTE_EDGES if routed else 0  # R: no routes on the highway, the merge
         nodes = max((len(routing(k.name, k.largest).nodes) for k in routed), default=0)
