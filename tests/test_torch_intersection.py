@@ -14,8 +14,8 @@ import torch
 from forsim.envs.torch_world import TorchWorld, import_highway_env
 from forsim.envs.world import World
 from tests.conftest import compose_cfg
-from tests.test_torch_roundabout import routes_equal
-from tests.test_torch_world import _frame_errors, _positions, _same_start
+from tests.test_torch_roundabout import play_side_by_side, routes_equal
+from tests.test_torch_world import _positions, _same_start
 
 F64 = torch.float64
 SEEDS = list(range(8))
@@ -50,29 +50,14 @@ def test_whole_intersection_episodes_from_the_same_seed(drive_cbv: bool):
     """Every vehicle's trajectory stays within 1e-3 m of highway-env's for the whole 15 s episode on 8 seeds, with the
     same vehicles on the road at every frame (arrivals, departures) and the same yielding ones; with a CBV braked for
     3 s and handed back."""
-    cfg = compose_cfg("env=intersection")
-    tw, worlds = _same_start(cfg, SEEDS)
-    cbv = 1
-    errors = []
-    for frame in range(round(cfg.env.duration / cfg.env.dt)):
-        acc = torch.zeros(len(SEEDS), tw.capacity, dtype=F64)
-        steer, override = torch.zeros_like(acc), torch.zeros_like(acc, dtype=torch.bool)
-        driven = drive_cbv and 20 <= frame < 50
-        for e, world in enumerate(worlds):
-            controls = None
-            if driven and cbv in world.ids():
-                controls = {cbv: (-4.0, 0.0)}
-                acc[e, cbv], override[e, cbv] = -4.0, True
-            world.step_frame(controls)
-        tw.step_frame(acc, steer, override)
+
+    def check(tw, worlds):
         _alive_ids_equal(tw, worlds)
-        errors.append(max(_frame_errors(tw, worlds)))
-        routes_equal(tw, worlds, "intersection")
         for e, world in enumerate(worlds):
             for v in world.vehicles:
-                assert bool(tw.yielding[e, world._id(v)]) == bool(getattr(v, "is_yielding", False)), (frame, e)
-    first = next((k for k, err in enumerate(errors) if err >= 1e-3), None)
-    assert first is None, f"frame {first}: {errors[first]:.3g} m apart"
+                assert bool(tw.yielding[e, world._id(v)]) == bool(getattr(v, "is_yielding", False)), e
+
+    play_side_by_side("intersection", drive_cbv, check)
 
 
 @pytest.mark.parametrize("seed, frames", [(0, 0), (1, 40), (2, 90), (5, 140)])

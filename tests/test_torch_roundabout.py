@@ -44,13 +44,12 @@ def test_roundabout_spawn_is_highway_envs_draw_for_draw():
     assert tw.traffic.target_speed[:, 0].tolist() == [8.0] * len(SEEDS)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("drive_cbv", [False, True])
-def test_whole_roundabout_episodes_from_the_same_seed(drive_cbv: bool):
-    """Every vehicle's trajectory stays within 1e-3 m of highway-env's for the whole 20 s episode, on 8 seeds, with
-    the routes equal at every frame (heads popped at the same lane ends); with a CBV braked hard for 3 s and then
-    handed back, which plans its route again from where it is."""
-    cfg = compose_cfg("env=roundabout")
+def play_side_by_side(scenario: str, drive_cbv: bool, check=None) -> float:
+    """Whole episodes of ``scenario`` on ``SEEDS`` in highway-env and in a float64 torch world, frame by frame, the
+    routes checked equal at every frame (and ``check(tw, worlds)`` if given); with ``drive_cbv``, vehicle 1 is braked
+    at -4 m/s^2 for 3 s (frames 20-49, while it is on the road) and then handed back. Returns the largest position
+    difference [m] of any frame, asserting it stays below 1e-3 m (naming the first frame that does not)."""
+    cfg = compose_cfg(f"env={scenario}")
     tw, worlds = _same_start(cfg, SEEDS)
     cbv = 1
     errors = []
@@ -60,15 +59,27 @@ def test_whole_roundabout_episodes_from_the_same_seed(drive_cbv: bool):
         driven = drive_cbv and 20 <= frame < 50
         for e, world in enumerate(worlds):
             controls = None
-            if driven:
+            if driven and cbv in world.ids():
                 controls = {cbv: (-4.0, 0.0)}
                 acc[e, cbv], override[e, cbv] = -4.0, True
             world.step_frame(controls)
         tw.step_frame(acc, steer, override)
+        if check is not None:
+            check(tw, worlds)
         errors.append(max(_frame_errors(tw, worlds)))
-        routes_equal(tw, worlds)
+        routes_equal(tw, worlds, scenario)
     first = next((k for k, err in enumerate(errors) if err >= 1e-3), None)
     assert first is None, f"frame {first}: {errors[first]:.3g} m apart"
+    return max(errors)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("drive_cbv", [False, True])
+def test_whole_roundabout_episodes_from_the_same_seed(drive_cbv: bool):
+    """Every vehicle's trajectory stays within 1e-3 m of highway-env's for the whole 20 s episode, on 8 seeds, with
+    the routes equal at every frame (heads popped at the same lane ends); with a CBV braked hard for 3 s and then
+    handed back, which plans its route again from where it is."""
+    play_side_by_side("roundabout", drive_cbv)
 
 
 def _stepped_pair(seed: int, frames: int) -> tuple[World, TorchWorld]:

@@ -719,6 +719,8 @@ class TorchWorld:
         # One kind per scenario: env=mix has each of its own (forsim.envs.mix), drawn per episode by the seed
         self.mix = weights_of(cfg) if is_mix(cfg) else None
         configs = scenario_configs(cfg) if self.mix else {str(cfg.get("name") or cfg["scenario"]): cfg}
+        if self.mix and duration is None and cfg.get("duration") is not None:
+            duration = float(cfg["duration"])  # a mix's duration holds for every scenario (MixedWorld's)
         self.kinds = [_Kind(name, c, _road_spec(domain, name) or {}, duration) for name, c in configs.items()]
         self.kind_index = {k.name: i for i, k in enumerate(self.kinds)}
         self.pad_points = (scene_shape(cfg)[3] if self.mix else self.kinds[0].points) if pad_points is None \
@@ -1044,7 +1046,11 @@ class TorchWorld:
         self._physics(acc, steer, override)
         self.frame += 1
         if "intersection" in self.kind_index:
-            self._between_decisions((self.frame % self.frames_per_decision == 0) & self.kind_mask("intersection"))
+            # no arrivals once an episode is over: a world stepped past its end (the evaluation's last worlds wait
+            # for the others) keeps the slots it was sized for
+            running = self.frame <= torch.round(self.duration / self.dt)
+            self._between_decisions((self.frame % self.frames_per_decision == 0) & self.kind_mask("intersection")
+                                    & running)
         self._record()
 
     def _physics(self, acc: torch.Tensor | None = None, steer: torch.Tensor | None = None,
@@ -1143,7 +1149,7 @@ class TorchWorld:
                   **{**DEFAULT_DRIVER, **JUNCTION_DRIVER, "delta": [v["delta"] for v in vehicles]}}
         for name, value in floats.items():
             field = getattr(t, name)
-            field[e, n] = torch.as_tensor(np.broadcast_to(np.asarray(value, dtype=np.float64), (len(vehicles),)),
+            field[e, n] = torch.as_tensor(np.broadcast_to(np.asarray(value, dtype=np.float64), (len(vehicles),)).copy(),
                                           dtype=field.dtype, device=dev)
         lanes = torch.as_tensor([v["lane"] for v in vehicles], dtype=torch.int64, device=dev)
         t.lane[e, n], t.target_lane[e, n], t.route_head[e, n] = lanes, lanes, 0
