@@ -231,6 +231,7 @@ def test_box_test_is_rotated_rectangles_intersect():
     assert 0.1 * Q < sum(want) < 0.9 * Q
 
 
+@pytest.mark.slow
 def test_regulation_is_highway_envs_on_junction_states():
     """On every state: each vehicle's ``predict_trajectory_constant_speed`` (1e-9), each pair's
     ``is_conflict_possible``, the vehicles ``enforce_road_rules`` freezes and every target speed after it; the

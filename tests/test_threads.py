@@ -72,6 +72,7 @@ def test_set_threads_none_is_the_policys_default_at_most_the_cores_this_process_
         torch.set_num_threads(before)
 
 
+@pytest.mark.slow
 def test_the_bench_times_a_policy_alone_and_beside_a_competitor_and_writes_its_columns(tmp_path, capsys):
     from forsim.bench import threads as bench
 
