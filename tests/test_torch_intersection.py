@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from forsim.envs.torch_world import TorchWorld, import_highway_env
+from forsim.envs.torch_world import TorchWorld
 from forsim.envs.world import World
 from tests.conftest import compose_cfg
-from tests.test_torch_roundabout import play_side_by_side, routes_equal
+from tests.test_torch_roundabout import play_side_by_side, routes_equal, stepped_pair
 from tests.test_torch_world import _positions, _same_start
 
 F64 = torch.float64
@@ -66,13 +66,7 @@ def test_intersection_scene_export_is_world_scene_on_the_same_state(seed: int, f
     the exits' U-turns, the other branches at each approach, every agent's route lanes."""
     from tests.test_torch_world import _assert_same_scene
 
-    cfg = compose_cfg("env=intersection", "world=highway_env")
-    world = World(cfg.env, seed=seed)
-    for _ in range(frames):
-        world.step_frame()
-    tw = TorchWorld(cfg.env, batch=1, dtype=F64)
-    tw.reset([seed])
-    import_highway_env(world, tw)
+    world, tw = stepped_pair(seed, frames, "intersection")
     ids = world.ids()
     cbv = int(ids[1])
     expected = world.scene({cbv: 0})

@@ -82,12 +82,12 @@ def test_whole_roundabout_episodes_from_the_same_seed(drive_cbv: bool):
     play_side_by_side("roundabout", drive_cbv)
 
 
-def _stepped_pair(seed: int, frames: int) -> tuple[World, TorchWorld]:
-    """highway-env's roundabout and a float64 torch world, both from ``seed`` and ``frames`` frames on (the torch
+def stepped_pair(seed: int, frames: int, scenario: str = "roundabout") -> tuple[World, TorchWorld]:
+    """highway-env's ``scenario`` and a float64 torch world, both from ``seed`` and ``frames`` frames on (the torch
     world imported from highway-env's state, so that the checks below read one state)."""
     from forsim.envs.torch_world import import_highway_env
 
-    cfg = compose_cfg("env=roundabout", "world=highway_env")
+    cfg = compose_cfg(f"env={scenario}", "world=highway_env")
     world = World(cfg.env, seed=seed)
     for _ in range(frames):
         world.step_frame()
@@ -103,7 +103,7 @@ def test_roundabout_scene_export_is_world_scene_on_the_same_state(seed: int, fra
     lanes, the successors and the other branches at each node, and every agent's route lanes."""
     from tests.test_torch_world import _assert_same_scene
 
-    world, tw = _stepped_pair(seed, frames)
+    world, tw = stepped_pair(seed, frames)
     ids = world.ids()
     cbv = int(ids[1])
     expected = world.scene({cbv: 0})
@@ -117,7 +117,7 @@ def test_roundabout_scene_export_is_world_scene_on_the_same_state(seed: int, fra
 def test_route_paths_are_world_route_paths(seed: int, frames: int):
     """``TorchWorld.route_paths`` (the CBV selection's paths at junctions) are ``World.route_paths``: along each
     vehicle's route through the ring and out of it, at its speed (at least 2 m/s), 5 s at 0.5 s."""
-    world, tw = _stepped_pair(seed, frames)
+    world, tw = stepped_pair(seed, frames)
     ids = world.ids()
     expected = world.route_paths(ids, 5.0, 0.5, 2.0)
     got = tw.route_paths(5.0, 0.5, 2.0)[0, ids]
@@ -131,7 +131,7 @@ def test_batched_cbv_selection_along_routes_is_cbv_selectors():
     from forsim.envs.cbv import CBVSelector
 
     for seed in range(8):
-        world, tw = _stepped_pair(seed, 10 * seed)
+        world, tw = stepped_pair(seed, 10 * seed)
         ids = world.ids()
         t = tw.traffic
         xy = t.xy

@@ -319,16 +319,10 @@ def mobil(view: View, table: tuple[torch.Tensor, torch.Tensor], world: torch.Ten
 
 def lane_id(road: Road, world: torch.Tensor, lane: torch.Tensor) -> torch.Tensor:
     """``[Q]`` highway-env's lane id (``lane_index[2]``) of lane slots ``lane [Q]`` in worlds ``world [Q]``: the
-    number of lanes left of it on its road (``Road.left`` links); -1 slots read 0."""
-    out = torch.zeros_like(lane)
-    current = lane
-    for _ in range(road.left.shape[1]):
-        current = torch.where(current >= 0, road.left[world, current.clamp(min=0)], current)
-        step = current >= 0
-        if not bool(step.any()):
-            break
-        out = out + step.to(out.dtype)
-    return out
+    slot's place on its road (``Road.edge_lane0``, its road's first slot); -1 slots read 0."""
+    slot = lane.clamp(min=0)
+    first = road.edge_lane0[world, road.edge[world, slot].clamp(min=0)]
+    return torch.where(lane >= 0, slot - first, 0)
 
 
 # --- 4. lateral controller ----------------------------------------------------------------------------------
