@@ -59,6 +59,26 @@ def test_one_idm_vehicle_changing_lane_follows_highway_env_for_20_s():
     assert abs(world.av.position[1] - 4.0 * world.av.target_lane_index[2]) < 0.5
 
 
+@pytest.mark.parametrize("heading", [1.2, -1.2])
+def test_saturated_steering_turns_the_way_highway_envs_does_in_float32(heading: float):
+    """A slow vehicle far off its lane's heading asks for more than a full turn (|L/2 / v rate| > 1): the steering
+    saturates at +-MAX_STEERING_ANGLE towards the lane, as highway-env's ``steering_control``, in float32 too (where
+    ``tan(asin(1))`` had flipped its sign: the roundabout's float32 episodes lost vehicles at its exits)."""
+    cfg = compose_cfg("env.highway.vehicles_count=0")
+    world = World(cfg.env, seed=0)
+    av = world.av
+    av.heading, av.speed = heading, 2.0
+    av.on_state_update()
+    expected = av.steering_control(av.target_lane_index)
+    assert abs(expected) == pytest.approx(T.MAX_STEERING_ANGLE)
+    for dtype in (torch.float32, F64):
+        tw = TorchWorld(cfg.env, batch=1, dtype=dtype)
+        import_highway_env(world, tw)
+        lon, lat = lane_frame(tw.road, tw.traffic.xy)
+        steer = T.steering_control(tw.traffic, tw.road, lon, lat)[0, 0]
+        assert float(steer) == pytest.approx(expected, abs=1e-6), dtype
+
+
 def _random_road_state(rng: np.random.Generator, road: Road) -> list[IDMVehicle]:
     """3-12 IDM vehicles on a 4-lane road within 120 m, some off their lane centre, varied constants."""
     vehicles = []

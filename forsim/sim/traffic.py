@@ -350,8 +350,11 @@ def steering_control(traffic: Traffic, road: Road, lon: torch.Tensor, lat: torch
     command = -KP_LATERAL * target_lat
     heading_ref = heading + torch.asin((command / speed).clamp(-1, 1)).clamp(-math.pi / 4, math.pi / 4)
     rate = KP_HEADING * wrap_to_pi(heading_ref - traffic.yaw)
-    slip = torch.asin((HALF_LENGTH / speed * rate).clamp(-1, 1))
-    return torch.atan(2 * torch.tan(slip)).clamp(-MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
+    # atan(2 tan(asin(c))) as atan2(2 c, sqrt(1 - c^2)): at a saturated |c| = 1, float32's asin rounds to just past
+    # pi/2, where tan changes sign; highway-env's float64 lands just short of it (a full +-MAX_STEERING_ANGLE turn)
+    c = (HALF_LENGTH / speed * rate).clamp(-1, 1)
+    steer = torch.atan2(2 * c, torch.sqrt((1 - c * c).clamp_min(0)))
+    return steer.clamp(-MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
 
 
 # --- 5. one frame: decide, then advance ---------------------------------------------------------------------
