@@ -74,3 +74,28 @@ def test_intersection_scene_export_is_world_scene_on_the_same_state(seed: int, f
     _assert_same_scene(got, expected)
     np.testing.assert_allclose(tw.route_paths(5.0, 0.5, 2.0)[0, ids].numpy(), world.route_paths(ids, 5.0, 0.5, 2.0),
                                atol=1e-6)
+
+
+def test_frames_on_the_vehicles_on_the_road_only_change_nothing(monkeypatch):
+    """A frame's pairwise steps run on the vehicles on the road (``on_road_first``: ~10 of the intersection's 41 slots);
+    40 float64 frames of 8 worlds, with a decision step's departures and arrivals, equal the frames on every slot
+    bit for bit."""
+    import forsim.envs.torch_world as tw_module
+
+    cfg = compose_cfg("env=intersection")
+    states = []
+    for share in (tw_module.COMPACT_SHARE, 0.0):  # 0: every slot
+        monkeypatch.setattr(tw_module, "COMPACT_SHARE", share)
+        tw = TorchWorld(cfg.env, batch=len(SEEDS), dtype=F64)
+        tw.reset(SEEDS)
+        kept = tw_module.on_road_first(tw.traffic.alive)
+        for _ in range(40):
+            tw.step_frame()
+        states.append((kept, tw.traffic, tw.yielding))
+    (kept, compact, yielding), (everything, full, full_yielding) = states
+    assert everything is None and kept is not None and kept.shape[1] < tw.capacity / 2
+    on_road = tw.traffic.alive[0].nonzero()[:, 0]
+    assert kept[0, :len(on_road)].tolist() == sorted(kept[0, :len(on_road)].tolist())  # slot order kept
+    for name in ("x", "y", "yaw", "speed", "lane", "target_lane", "target_speed", "crashed", "alive", "route_head"):
+        assert torch.equal(getattr(compact, name), getattr(full, name)), name
+    assert torch.equal(yielding, full_yielding)

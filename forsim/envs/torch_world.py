@@ -589,6 +589,46 @@ def _largest(spec: Any) -> Any:
     return float(spec["high"])
 
 
+# Below this share of a world's slots on the road, a frame's pairwise steps run on those vehicles only (the
+# intersection: ~10 vehicles in the 41-91 slots its arrivals need); above it the gathers would cost more than they save.
+COMPACT_SHARE = 0.75
+
+
+def on_road_first(alive: torch.Tensor, share: float | None = None) -> torch.Tensor | None:
+    """``[E, K]`` every world's slots of its vehicles on the road (``alive [E, N]``) first, in slot order (so every
+    tie a slot order breaks, and the AV's slot 0, stay as they were), K the most any world has; None where K is more
+    than ``share`` (default :data:`COMPACT_SHARE`) of N (every slot is then kept)."""
+    N, share = alive.shape[1], COMPACT_SHARE if share is None else share
+    K = max(int(alive.sum(1).max()), 1)
+    if K > share * N:
+        return None
+    return torch.sort((~alive).to(torch.uint8), dim=1, stable=True).indices[:, :K]
+
+
+def _slot_index(keep: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``keep [E, K]`` expanded to ``x [E, N, ...]``'s trailing dims."""
+    return keep.view(*keep.shape, *(1,) * (x.dim() - 2)).expand(*keep.shape, *x.shape[2:])
+
+
+def take_slots(x, keep: torch.Tensor | None):
+    """``x [E, N, ...]`` (a tensor or a :class:`Traffic`) at the slots ``keep [E, K]``: ``[E, K, ...]`` (None: x)."""
+    if keep is None:
+        return x
+    if isinstance(x, torch.Tensor):
+        return x.gather(1, _slot_index(keep, x))
+    return x.apply(lambda v: v.gather(1, _slot_index(keep, v)), batch_size=keep.shape)
+
+
+def put_slots(full, keep: torch.Tensor | None, part):
+    """``full [E, N, ...]`` with its slots ``keep [E, K]`` replaced by ``part [E, K, ...]`` (:func:`take_slots`'s
+    inverse; None: ``part`` is the whole)."""
+    if keep is None:
+        return part
+    if isinstance(full, torch.Tensor):
+        return full.scatter(1, _slot_index(keep, full), part)
+    return full.apply(lambda v, p: v.scatter(1, _slot_index(keep, v), p), part)
+
+
 class HumanDrivers:
     """The driving logs' ``HumanDriver`` (``forsim.envs.world``) for every vehicle of ``E`` worlds: its drawn
     IDM/MOBIL parameters (set on the :class:`Traffic` driver fields), the reaction time (the acceleration applied
@@ -1066,7 +1106,12 @@ class TorchWorld:
             self._plan_again(handed_back)
         acting = t.alive & ~t.crashed & ~override
         wander = None if self.drivers is None else self.drivers.wander_step(acting)
-        t, idm_acc, idm_steer = decide(t, self.road, acting, wander)
+        # the pairwise steps (neighbours, the rules' conflicts, collisions) on the vehicles on the road only
+        keep = on_road_first(t.alive)
+        sub = functools.partial(take_slots, keep=keep)
+        decided, idm_acc, idm_steer = decide(sub(t), self.road, sub(acting), None if wander is None else sub(wander))
+        t = put_slots(t, keep, decided)
+        idm_acc, idm_steer = put_slots(t.acc, keep, idm_acc), put_slots(t.steer, keep, idm_steer)
         if self.drivers is not None:
             idm_acc = self.drivers.react(idm_acc, acting)
         # A crashed vehicle does not act: it keeps its last command (the bicycle's crash override applies).
@@ -1080,9 +1125,11 @@ class TorchWorld:
         if junction:  # RegulatedRoad.step: the rules, then Road.step
             due = (self.road_steps % regulation_period(self.dt) == 0) & self.kind_mask("intersection")
             if bool(due.any()):
-                t.target_speed, self.yielding = enforce_road_rules(t, self.road, self.yielding, due, self.order)
-        order = self.order if junction else None  # elsewhere the AV comes first
-        self.traffic = advance(t, self.road, new_acc, new_steer, self.dt, order)
+                speed, yielding = enforce_road_rules(sub(t), self.road, sub(self.yielding), due, sub(self.order))
+                t.target_speed = put_slots(t.target_speed, keep, speed)
+                self.yielding = put_slots(self.yielding, keep, yielding)
+        order = sub(self.order) if junction else None  # elsewhere the AV comes first
+        self.traffic = put_slots(t, keep, advance(sub(t), self.road, sub(new_acc), sub(new_steer), self.dt, order))
         self.overridden = override
 
     # --- the intersection's arrivals and departures ------------------------------------------------------
