@@ -30,6 +30,7 @@ from forsim.envs.cbv import CONFLICT_RADIUS, FREE, MIN_PATH_SPEED
 from forsim.envs.checks import env_problems, torch_world_problems
 from forsim.envs.highway import GROUP, PATH_STEP, dones, scene_spec
 from forsim.envs.torch_world import TorchWorld
+from forsim.envs.worlds import Worlds
 from forsim.plain import to_plain
 from forsim.reward import RewardModel, transition_reward
 from forsim.scene import Scene
@@ -110,21 +111,29 @@ class BatchedCBVSelector:
 
 
 def make_batched_env(cfg, batch: int | None = None, **kwargs) -> BatchedTrafficEnv:
-    """``BatchedTrafficEnv`` from a composed run config (``world=torch``): ``cfg.env``'s keys and
-    ``forsim.envs.highway.env_args``, ``batch`` worlds (default ``cfg.world.batch``) of ``cfg.world.dtype`` on
-    ``cfg.device``."""
+    """``BatchedTrafficEnv`` from a composed run config: ``cfg.env``'s keys and ``forsim.envs.highway.env_args``,
+    ``batch`` worlds on ``cfg.device``. On ``world=torch`` a ``TorchWorld`` (default ``cfg.world.batch`` worlds, of
+    ``cfg.world.dtype``); on ``world=highway_env`` as many highway-env worlds stepped in turn
+    (``forsim.envs.worlds.HighwayEnvWorlds``, the reference; default one)."""
     from omegaconf import OmegaConf
 
     from forsim.envs.highway import env_args
     from forsim.envs.torch_world import DTYPES
 
-    check(torch_world_problems(cfg.world))
     keys = OmegaConf.to_container(cfg.env, resolve=True)
     for hydra_key in ("_target_", "_recursive_"):
         keys.pop(hydra_key, None)
     keys.update(env_args(cfg, **kwargs))
-    return BatchedTrafficEnv(**keys, batch=int(cfg.world.batch if batch is None else batch),
-                             device=str(cfg.get("device", "cpu")), dtype=DTYPES[cfg.world.dtype])
+    device = str(cfg.get("device", "cpu"))
+    if OmegaConf.select(cfg, "world.name") == "highway_env":
+        from forsim.envs.worlds import HighwayEnvWorlds
+
+        E = 1 if batch is None else int(batch)
+        worlds = HighwayEnvWorlds(cfg.env, batch=E, duration=keys.get("duration"), device=device)
+        return BatchedTrafficEnv(**keys, batch=E, device=device, dtype=worlds.dtype, world=worlds)
+    check(torch_world_problems(cfg.world))
+    return BatchedTrafficEnv(**keys, batch=int(cfg.world.batch if batch is None else batch), device=device,
+                             dtype=DTYPES[cfg.world.dtype])
 
 
 def make_closed_loop_env(cfg, batch: int, **kwargs):
@@ -153,7 +162,7 @@ class BatchedTrafficEnv(EnvBase):
                  pid: PIDController | None = None, cbv_control: str = "policy",
                  control_limits: tuple[float, float] = (3.0, 0.3), cbv_routes: bool = False,
                  mix: Mapping | None = None, scenarios: Mapping | None = None, device: str | torch.device = "cpu",
-                 dtype: torch.dtype = torch.float32, world: TorchWorld | None = None):
+                 dtype: torch.dtype = torch.float32, world: Worlds | None = None):
         self._args = {k: v for k, v in locals().items() if k not in ("self", "__class__", "batch", "world")}
         check(env_problems(dict(dt=dt, decision_period=decision_period, duration=duration, n_cbv=n_cbv,
                                 cbv_radius=cbv_radius, cbv_release_radius=cbv_release_radius, scene=scene, mix=mix,
@@ -181,7 +190,7 @@ class BatchedTrafficEnv(EnvBase):
         self._next_seed = int(seed)
         self._last: TensorDictBase | None = None
         self._carry_on = False
-        if world is None:
+        if world is None or bool((self.world.seeds < 0).all()):  # a world with no episode yet starts seeds 0, 1, ...
             self.world.reset(list(range(self.E)))
         self._make_specs(self.world.scene(self.selector.slots))
 

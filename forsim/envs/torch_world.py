@@ -260,6 +260,31 @@ class _Kind:
         return int(self.largest.get("vehicles_count", 0)) + EXTRA_VEHICLES[self.name]
 
 
+def world_kinds(cfg: Mapping, domain: Mapping, duration: float | None) -> list[_Kind]:
+    """The :class:`_Kind` of every scenario the worlds of ``cfg`` (a plain ``cfg.env``) play: its own, or each of
+    ``env=mix``'s (``forsim.envs.mix``), with the driving logs' ``domain`` road draws; ``duration`` [s] (None: each
+    scenario's own, but a mix's ``duration`` holds for every scenario, as ``MixedWorld``'s)."""
+    from forsim.envs.mix import is_mix, scenario_configs
+    from forsim.envs.world import _road_spec
+
+    mix = is_mix(cfg)
+    configs = scenario_configs(cfg) if mix else {str(cfg.get("name") or cfg["scenario"]): cfg}
+    if mix and duration is None and cfg.get("duration") is not None:
+        duration = float(cfg["duration"])
+    return [_Kind(name, c, _road_spec(domain, name) or {}, duration) for name, c in configs.items()]
+
+
+def episode_slots(kinds: Sequence[_Kind], dt: float, frames_per_decision: int,
+                  max_frames: int | None = None) -> tuple[int, int]:
+    """``(vehicle slots, frames)`` an episode of any of ``kinds`` needs: the slots of its vehicles (ids) and the
+    frames it may run (its own duration, or ``max_frames``)."""
+    def frames_of(kind: _Kind) -> int:
+        return round(kind.duration / dt) + 1 if max_frames is None else int(max_frames)
+
+    return (max(k.capacity(frames_of(k) // frames_per_decision) for k in kinds),
+            max(frames_of(k) for k in kinds))
+
+
 @functools.lru_cache(maxsize=256)
 def _scene_topology(scenario: str, key: tuple, slots: int) -> dict[str, np.ndarray]:
     """The lane topology the Scene exports, computed by ``World``'s lane map itself (``_LaneMap._successor`` and
@@ -743,8 +768,7 @@ class TorchWorld:
     def __init__(self, env_cfg: Any, batch: int, device: torch.device | str = "cpu",
                  dtype: torch.dtype = torch.float32, duration: float | None = None, pad_points: int | None = None,
                  domain: Mapping | None = None, max_frames: int | None = None):
-        from forsim.envs.mix import is_mix, scenario_configs, scene_shape, weights_of
-        from forsim.envs.world import _road_spec
+        from forsim.envs.mix import is_mix, scene_shape, weights_of
 
         check(torch_world_problems({"batch": batch, "dtype": DTYPE_NAME.get(dtype, str(dtype))}))
         cfg = to_plain(env_cfg)
@@ -758,10 +782,7 @@ class TorchWorld:
             int(scene["max_lanes"])
         # One kind per scenario: env=mix has each of its own (forsim.envs.mix), drawn per episode by the seed
         self.mix = weights_of(cfg) if is_mix(cfg) else None
-        configs = scenario_configs(cfg) if self.mix else {str(cfg.get("name") or cfg["scenario"]): cfg}
-        if self.mix and duration is None and cfg.get("duration") is not None:
-            duration = float(cfg["duration"])  # a mix's duration holds for every scenario (MixedWorld's)
-        self.kinds = [_Kind(name, c, _road_spec(domain, name) or {}, duration) for name, c in configs.items()]
+        self.kinds = world_kinds(cfg, domain, duration)
         self.kind_index = {k.name: i for i, k in enumerate(self.kinds)}
         self.pad_points = (scene_shape(cfg)[3] if self.mix else self.kinds[0].points) if pad_points is None \
             else int(pad_points)
@@ -772,11 +793,7 @@ class TorchWorld:
         self.lane_slots = max(int(b["valid"].sum()) for b in biggest)
         self.table_points = max(b["arc_s"].shape[1] for b in biggest) + 1
         self.obstacles = max(len(b["obstacle_valid"]) for b in biggest)
-        def frames_of(kind: _Kind) -> int:  # the frames an episode of the kind may run (its own duration)
-            return round(kind.duration / self.dt) + 1 if max_frames is None else int(max_frames)
-
-        frames = max(frames_of(k) for k in self.kinds)
-        self.capacity = max(k.capacity(frames_of(k) // self.frames_per_decision) for k in self.kinds)
+        self.capacity, frames = episode_slots(self.kinds, self.dt, self.frames_per_decision, max_frames)
         routed = [k for k in self.kinds if k.name in ROUTED]
         self.route_length = ROUTE_EDGES if routed else 0  # R: no routes on the highway, the merge
         nodes = max((len(routing(k.name, k.largest).nodes) for k in routed), default=0)

@@ -1,0 +1,91 @@
+"""One batched path for the real domain (issue 27, item 2): ``BatchedTrafficEnv`` on E highway-env worlds
+(``forsim.envs.worlds.HighwayEnvWorlds``) is ``TrafficEnv`` world by world, and agrees with itself on the batched
+torch world."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from forsim.envs.worlds import HighwayEnvWorlds
+from tests.conftest import compose_cfg
+
+
+def _envs(env: str, batch: int, seed: int):
+    from forsim.envs.batched import make_batched_env
+    from forsim.envs.highway import make_env
+
+    cfg = compose_cfg(f"env={env}", "world=highway_env")
+    batched = make_batched_env(cfg, batch=batch, seed=seed)
+    assert isinstance(batched.world, HighwayEnvWorlds)
+    return cfg, batched, [make_env(cfg, seed=seed + e) for e in range(batch)]
+
+
+@pytest.mark.parametrize("env", ["highway", "intersection"])
+def test_batched_env_on_highway_env_worlds_is_traffic_env_world_by_world(env: str):
+    """World e of the batched env on highway-env worlds, from seed s + e, gives TrafficEnv's observations, CBV slots,
+    rewards and dones on s + e, decision step by decision step (the episodes that end start the next seeds)."""
+    from torchrl.envs.utils import step_mdp
+
+    from forsim.envs.highway import constant_velocity_action
+
+    cfg, batched, singles = _envs(env, 2, seed=7)
+    horizon = int(cfg.model.horizon)
+    btd, tds = batched.reset(), [s.reset() for s in singles]
+    for _ in range(10):
+        for td in tds:
+            td[("agents", "action")] = constant_velocity_action(td, horizon)
+        btd[("agents", "action")] = torch.stack([constant_velocity_action(btd[e], horizon) for e in range(2)])
+        btd, tds = batched.step(btd), [s.step(td) for s, td in zip(singles, tds, strict=True)]
+        for e, td in enumerate(tds):
+            a, b = td["next"], btd["next"][e]
+            assert torch.allclose(a["scene", "agents"], b["scene", "agents"], atol=1e-4), e
+            for key in (("agents", "vehicle_id"), ("agents", "mask"), ("agents", "done"), ("agents", "collision"),
+                        "done"):
+                assert torch.equal(a[key], b[key]), (e, key)
+            assert torch.allclose(a["agents", "reward"], b["agents", "reward"], atol=1e-4), e
+        btd = batched.maybe_reset(step_mdp(btd))
+        tds = [s.maybe_reset(step_mdp(td)) for s, td in zip(singles, tds, strict=True)]
+
+
+def test_highway_env_worlds_clone_steps_on_as_the_original():
+    """A clone of the worlds (repeats allowed) steps on as its original does, and leaves it as it was."""
+    cfg = compose_cfg("env=intersection")
+    worlds = HighwayEnvWorlds(cfg.env, batch=2)
+    worlds.reset([3, 4])
+    for _ in range(7):
+        worlds.step_frame()
+    copy = worlds.clone([1, 1])
+    for _ in range(12):
+        worlds.step_frame()
+        copy.step_frame()
+    for e in range(2):
+        assert torch.equal(copy.traffic.alive[e], worlds.traffic.alive[1])
+        assert torch.equal(copy.traffic.x[e], worlds.traffic.x[1])
+    assert copy.frame.tolist() == [19, 19] and worlds.seeds.tolist() == [3, 4]
+
+
+@pytest.mark.parametrize("env", ["highway", "intersection"])
+def test_batched_evaluation_on_highway_env_worlds_logs_what_the_episode_loop_logs(env: str):
+    """The batched evaluation loop on 2 highway-env worlds (3 episodes: a world takes the next seed when its episode
+    ends) writes the per-tick log the one-episode-at-a-time loop writes on the same seeds, row for row."""
+    import numpy as np
+    import pandas as pd
+
+    from forsim.envs.batched import make_batched_env
+    from forsim.envs.highway import make_env
+    from forsim.evaluate import run_episodes, run_episodes_batched
+    from forsim.models.planner import Planner
+    from forsim.policy import TrafficPolicy
+
+    cfg = compose_cfg(f"env={env}", "world=highway_env", "budget=tiny")
+    torch.manual_seed(0)
+    policy = TrafficPolicy(Planner.from_cfg(cfg.model).eval(), cfg.model, mode="greedy")
+    seeds = [11, 12, 13]
+    expected = run_episodes(make_env(cfg, duration=3.0), policy, seeds, progress=False)
+    got = run_episodes_batched(make_batched_env(cfg, 2, duration=3.0), policy, seeds, progress=False)
+    assert got.columns.tolist() == expected.columns.tolist()
+    exact = [c for c in expected.columns if expected[c].dtype.kind not in "f"]
+    pd.testing.assert_frame_equal(got[exact], expected[exact])
+    floats = [c for c in expected.columns if c not in exact]
+    np.testing.assert_allclose(got[floats].to_numpy(float), expected[floats].to_numpy(float), atol=1e-4)
