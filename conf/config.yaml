@@ -3,7 +3,7 @@
 defaults:
   - _self_                 # first: the groups and presets below override these keys
   - env: highway
-  - world: auto            # who steps the real domain: torch (batched) where it covers env (env=highway|merge), else highway_env
+  - world: auto            # who steps the real domain: torch (batched) where it covers env (every scenario), else highway_env
   - model: small
   - algo: rift
   - rollout: aligned

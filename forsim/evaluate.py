@@ -1,23 +1,24 @@
 """Closed-loop evaluation: the traffic policy drives the CBVs on evaluation seeds, greedy.
 
-``run_episodes`` plays one highway-env episode per evaluation seed (``forsim.demos.episode_seeds``
+``run_episodes`` plays one episode per evaluation seed (``forsim.demos.episode_seeds``
 ``"eval"``: disjoint from every training seed, and the same for every row of a seed, so rows drive the
 same scenarios) with the AV rule-based and each CBV executing its highest-score candidate, and returns
 a per-tick log (10 Hz, one row per agent in the Scene per frame) so that metrics can be recomputed
-without re-running. ``evaluate_stage`` saves it as ``eval_log.parquet`` in the run folder (:mod:`forsim.evallog`:
-its dtypes kept; ``read_eval_log`` reads it, or an older run's ``eval_log.csv.gz``), the metrics of
-each episode alone and their per-episode parts (``forsim.metrics.episode_metrics``) as
-``episode_metrics.csv`` and, last, the paper's metrics (``forsim.metrics``: collisions per km, off-road
-rate, route progress, ..., the mean reward R) in ``metrics.csv``: one row, one column per metric plus the
-run's experiment, algo, rollout, others, demos, env, budget and seed.
+without re-running. One loop serves both worlds (``BatchedTrafficEnv`` on ``forsim.envs.worlds``: ``world=torch``
+plays ``world.batch`` episodes side by side, ``world=highway_env`` one at a time per process). ``evaluate_stage``
+saves it as ``eval_log.parquet`` in the run folder (:mod:`forsim.evallog`: its dtypes kept; ``read_eval_log`` reads
+it, or an older run's ``eval_log.csv.gz``), the metrics of each episode alone and their per-episode parts
+(``forsim.metrics.episode_metrics``) as ``episode_metrics.csv`` and, last, the paper's metrics (``forsim.metrics``:
+collisions per km, off-road rate, route progress, ..., the mean reward R) in ``metrics.csv``: one row, one column per
+metric plus the run's experiment, algo, rollout, others, demos, env, budget and seed.
 
 Per-tick log columns: ``episode, seed, scenario, tick, time, agent_id, role (av | cbv | background),
 cbv_slot, x, y, yaw, speed, acc, steer, length, width, on_road, crashed, reward``. ``scenario`` names the
 episode's scenario (``env=mix`` draws one per episode seed, ``forsim.envs.mix``; otherwise always the env's).
 Under ``env=mix`` the run folder also gets ``scenario_metrics.csv``: the metrics of each scenario's
-episodes alone, one row per scenario (``scenario`` and the identity columns beside them). ``on_road`` uses
-highway-env's semantics on the Scene's lanes (on ``world=torch``: the world's own ``Vehicle.on_road``, each
-vehicle on its current lane of the whole road; the same on highway-env's roads, tested row for row);
+episodes alone, one row per scenario (``scenario`` and the identity columns beside them). ``on_road`` is the
+world's own ``Vehicle.on_road`` (each vehicle on its current lane of the whole road; the torch world's equals
+highway-env's, tested row for row);
 ``crashed`` is highway-env's flag at the end of the decision step the tick belongs to (a vehicle, once
 crashed, stays crashed). ``reward``: the run's reward model
 (``cfg.reward``, the reward the forward simulation optimises; the env's per-slot
@@ -48,7 +49,7 @@ from forsim.cache import atomic_write
 from forsim.checks import check
 from forsim.demos import episode_seeds, process_workers, spawn_pool
 from forsim.device import run_device
-from forsim.envs.batched import make_closed_loop_env
+from forsim.envs.batched import make_batched_env
 from forsim.envs.highway import GROUP
 from forsim.envs.mix import is_mix
 from forsim.evallog import EVAL_LOG, write_eval_log
@@ -56,7 +57,7 @@ from forsim.metrics import compute_metrics, episode_metrics
 from forsim.models.planner import Planner
 from forsim.policy import TrafficPolicy, scene_of
 from forsim.rows import run_identity
-from forsim.scene import ROLE_AV, ROLE_CBV, ROLE_PAD, AgentFeature, trim_lanes
+from forsim.scene import ROLE_AV, ROLE_CBV, ROLE_PAD, AgentFeature
 
 log = logging.getLogger(__name__)
 
@@ -64,88 +65,14 @@ ROLE_NAMES = {ROLE_AV: "av", ROLE_CBV: "cbv"}
 COLUMNS = ["x", "y", "yaw", "speed", "length", "width", "acc", "steer"]
 
 
-def _new_frames(td: TensorDictBase, frames: int, episode: int, seed: int, scenario: str, tick0: int, dt: float,
-                crashed_ids: set[int]) -> pd.DataFrame:
-    """Rows of the ``frames`` newest history frames of the observed Scene (all valid agents)."""
-    scene = trim_lanes(scene_of(td))
-    hist = scene.agents[:, -frames:, :]  # [N, f, F]
-    valid = scene.agent_valid[:, -frames:] & (scene.role != ROLE_PAD)[:, None]
-    xy = hist[..., [AgentFeature.X, AgentFeature.Y]]
-    on_road = scene.on_road(xy, hist[..., AgentFeature.YAW])  # [N, f]
-    n_idx, f_idx = valid.nonzero(as_tuple=True)
-    rows = hist[n_idx, f_idx].numpy()
-    ids = scene.agent_id[n_idx].numpy()
-    roles = scene.role[n_idx].numpy()
-    out = pd.DataFrame(rows[:, [int(getattr(AgentFeature, c.upper())) for c in COLUMNS]], columns=COLUMNS)
-    tick = tick0 + f_idx.numpy()
-    out.insert(0, "episode", episode)
-    out.insert(1, "seed", seed)
-    out.insert(2, "scenario", scenario)
-    out.insert(3, "tick", tick)
-    out.insert(4, "time", np.round(tick * dt, 6))
-    out.insert(5, "agent_id", ids)
-    out.insert(6, "role", [ROLE_NAMES.get(int(r), "background") for r in roles])
-    out.insert(7, "cbv_slot", scene.cbv_slot[n_idx].numpy())
-    out["on_road"] = on_road[n_idx, f_idx].numpy()
-    out["crashed"] = np.isin(ids, list(crashed_ids))
-    return out
-
-
-def _step_rewards(rows: pd.DataFrame, td: TensorDictBase, last_tick: int) -> np.ndarray:
-    """The ``reward`` column of one decision step's ``rows`` (see the module docstring): ``td`` is the
-    step's root TensorDict (the observation the policy acted on and ``"next"``)."""
-    drove = td[GROUP, "mask"].numpy()
-    rewards = pd.Series(td["next", GROUP, "reward"][..., 0].numpy()[drove].astype(np.float64),
-                        index=td[GROUP, "vehicle_id"].numpy()[drove])
-    out = np.full(len(rows), np.nan)
-    at_end = (rows.tick == last_tick).to_numpy()
-    out[at_end] = rows.agent_id[at_end].map(rewards).to_numpy()
-    lost = rewards.index.difference(rows.agent_id[at_end])
-    if len(lost):
-        log.warning("tick %d: the reward of vehicle(s) %s is not logged: no longer in the Scene",
-                    last_tick, ", ".join(map(str, lost)))
-    return out
-
-
-@torch.no_grad()
-def run_episodes(env, policy: TrafficPolicy, seeds: list[int], progress: bool = True,
-                 episodes: list[int] | None = None) -> pd.DataFrame:
-    """One episode per highway-env seed; returns the per-tick log (see the module docstring).
-    ``episodes``: the episode index of each seed (default 0, 1, ...)."""
-    frames, dt = env.frames, env.dt
-    parts = []
-    episodes = list(range(len(seeds))) if episodes is None else episodes
-    for episode, seed in tqdm(list(zip(episodes, seeds, strict=True)), desc="evaluation", unit="episode",
-                              disable=not progress):
-        env.set_seed(int(seed))
-        td = env.reset()
-        scenario, tick, crashed = env.world.scenario, 0, set()
-        while True:
-            td = policy(td)
-            # step, log, then reset what is done (TorchRL's step_and_maybe_reset, in two): the log of an
-            # episode's last step reads its own world (crash flags), not the next episode's.
-            td = env.step(td)
-            obs = td["next"]
-            ids = env.world.ids()
-            crashed |= set(ids[env.world.crashed()].tolist())
-            rows = _new_frames(obs, frames, episode, int(seed), scenario, tick + 1, dt, crashed)
-            rows["reward"] = _step_rewards(rows, td, tick + frames)
-            parts.append(rows)
-            tick += frames
-            if bool(obs["done"].any()):
-                break
-            td = env.maybe_reset(step_mdp(td))  # the per-slot dones of freed CBV slots
-    return pd.concat(parts, ignore_index=True)
-
-
-def _new_frames_batched(obs: TensorDictBase, worlds: torch.Tensor, frames: int, episode: np.ndarray,
+def _new_frames(obs: TensorDictBase, worlds: torch.Tensor, frames: int, episode: np.ndarray,
                         seed: np.ndarray, scenario: np.ndarray, tick0: np.ndarray, dt: float,
                         crashed: torch.Tensor, on_road: torch.Tensor) -> pd.DataFrame:
-    """:func:`_new_frames` for the worlds ``worlds [W]`` of a batched observation (Scene batch ``[E]``) at once;
+    """Rows of the ``frames`` newest history frames of the Scenes (all valid agents) of the worlds ``worlds [W]`` of an
+    observation (Scene batch ``[E]``);
     ``episode, seed, scenario, tick0 [E]`` per world, ``crashed [E, V]`` each world's vehicles' crash flags (by id),
     ``on_road [E, frames, V]`` theirs at each new frame (``BatchedTrafficEnv.frame_on_road``: the world's own
-    ``Vehicle.on_road``, which the Scene's lanes approximate for highway-env's log at a cost of 40% of the
-    batched evaluation)."""
+    ``Vehicle.on_road``; the Scene's lanes would approximate it at a cost of 40% of the evaluation)."""
     scene = scene_of(obs)[worlds]
     hist = scene.agents[:, :, -frames:, :]  # [W, N, f, F]
     valid = scene.agent_valid[:, :, -frames:] & (scene.role != ROLE_PAD)[..., None]
@@ -167,14 +94,16 @@ def _new_frames_batched(obs: TensorDictBase, worlds: torch.Tensor, frames: int, 
     out["on_road"] = on_road[worlds[w_idx], f_idx, ids].numpy()
     out["crashed"] = crashed[worlds[w_idx], ids].numpy()
     out["_world"] = world
-    out["_step"] = tick0[world]  # rows in run_episodes' order: by step, then agent, then tick
+    out["_step"] = tick0[world]  # rows by step, then agent, then tick
     return out
 
 
-def _step_rewards_batched(rows: pd.DataFrame, td: TensorDictBase, last_tick: np.ndarray,
+def _step_rewards(rows: pd.DataFrame, td: TensorDictBase, last_tick: np.ndarray,
                           worlds: torch.Tensor) -> np.ndarray:
-    """:func:`_step_rewards` for the rows of the logged worlds ``worlds [W]`` (``rows._world``), ``last_tick [E]``
-    per world (a world whose episodes are all played steps on unlogged: its rewards are not looked for)."""
+    """The ``reward`` column of one decision step's ``rows`` of the logged worlds ``worlds [W]`` (``rows._world``; see
+    the module docstring): ``td`` is the step's root TensorDict (the observation the policy acted on and ``"next"``),
+    ``last_tick [E]`` per world (a world whose episodes are all played steps on unlogged: its rewards are not looked
+    for)."""
     drove = torch.zeros_like(td[GROUP, "mask"])
     drove[worlds] = td[GROUP, "mask"][worlds]
     e, k = drove.nonzero(as_tuple=True)
@@ -191,10 +120,10 @@ def _step_rewards_batched(rows: pd.DataFrame, td: TensorDictBase, last_tick: np.
 
 
 @torch.no_grad()
-def run_episodes_batched(env, policy: TrafficPolicy, seeds: list[int], progress: bool = True) -> pd.DataFrame:
-    """:func:`run_episodes` on a ``BatchedTrafficEnv`` (``world=torch``): its ``E`` worlds play the episodes of
-    ``seeds`` side by side, each world taking the next seed when its episode ends; the same per-tick log (rows in
-    episode, then tick order)."""
+def run_episodes(env, policy: TrafficPolicy, seeds: list[int], progress: bool = True) -> pd.DataFrame:
+    """The episodes of ``seeds`` on a ``BatchedTrafficEnv`` (either world, ``forsim.envs.worlds``); returns the per-tick
+    log (see the module docstring; rows in episode, then tick order). Its ``E`` worlds play the episodes side by
+    side, each world taking the next seed when its episode ends."""
     E, frames, dt = env.E, env.frames, env.dt
     queue = list(enumerate(seeds))
     episode, seed = np.full(E, -1), np.full(E, -1)
@@ -221,9 +150,9 @@ def run_episodes_batched(env, policy: TrafficPolicy, seeds: list[int], progress:
         obs = step["next"]
         worlds = torch.as_tensor(np.flatnonzero(active), device="cpu")  # rows of the host's copy
         scenario = np.array(env.world.scenario_names(), dtype=object)  # each world's episode's (env=mix)
-        rows = _new_frames_batched(obs, worlds, frames, episode, seed, scenario, tick + 1, dt,
+        rows = _new_frames(obs, worlds, frames, episode, seed, scenario, tick + 1, dt,
                                    env.world.traffic.crashed.cpu(), env.frame_on_road.cpu())
-        rows["reward"] = _step_rewards_batched(rows, step, tick + frames, worlds)
+        rows["reward"] = _step_rewards(rows, step, tick + frames, worlds)
         parts.append(rows.drop(columns="_world"))
         tick += frames
         done = obs["done"].reshape(-1).numpy() & active
@@ -247,13 +176,11 @@ def _play(cfg_plain: dict, planner, seeds: list[int], episodes: list[int], progr
     cfg = OmegaConf.create(cfg_plain)
     planner = planner.to(run_device(cfg))  # a worker's copy comes from the host
     policy = TrafficPolicy(planner, cfg.model, mode="greedy") if isinstance(planner, Planner) else planner
-    batch = min(int(OmegaConf.select(cfg, "world.batch", default=1)), len(seeds))
-    env = make_closed_loop_env(cfg, batch, reward=cfg.reward, duration=float(cfg.budget.eval.duration))
-    if env.batch_size:  # world=torch: every episode in one process, world.batch side by side
-        out = run_episodes_batched(env, policy, seeds, progress)
-        out["episode"] = np.asarray(episodes)[out["episode"].to_numpy()]
-        return out
-    return run_episodes(env, policy, seeds, progress, episodes)
+    batch = min(int(OmegaConf.select(cfg, "world.batch", default=1)), len(seeds))  # highway-env: one at a time
+    env = make_batched_env(cfg, batch, reward=cfg.reward, duration=float(cfg.budget.eval.duration))
+    out = run_episodes(env, policy, seeds, progress)
+    out["episode"] = np.asarray(episodes)[out["episode"].to_numpy()]
+    return out
 
 
 def _play_in_worker(cfg_plain: dict, planner, seeds: list[int], episodes: list[int]) -> pd.DataFrame:

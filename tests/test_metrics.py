@@ -330,7 +330,7 @@ def test_undefined_metrics_are_nan_with_a_warning(caplog):
 
 
 def test_metrics_of_a_real_evaluation_log(tiny_cfg, one_thread):
-    from forsim.envs.highway import make_env
+    from forsim.envs.batched import make_batched_env
     from forsim.evaluate import run_episodes
     from forsim.models.planner import Planner
     from forsim.policy import TrafficPolicy
@@ -339,7 +339,7 @@ def test_metrics_of_a_real_evaluation_log(tiny_cfg, one_thread):
     # Untrained with random heads: any policy will do, but exact constant-acceleration anchors could keep
     # every CBV speed equal over the short episode.
     planner = varied_heads(Planner.from_cfg(tiny_cfg.model, dt=float(tiny_cfg.env.dt))).eval()
-    env = make_env(tiny_cfg, duration=2.0)
+    env = make_batched_env(tiny_cfg, 1, duration=2.0)
     log = run_episodes(env, TrafficPolicy(planner, tiny_cfg.model), [500_000], progress=False)
     m = compute_metrics(log, tiny_cfg.metrics)
     assert 0.0 < m["S-SW"] <= 1.0 and m["S-WD"] >= 0.0 and m["RP"] > 0.0

@@ -379,18 +379,18 @@ def test_batched_env_passes_torchrl_checks_and_is_traffic_env_world_by_world(env
 @pytest.mark.slow
 def test_batched_evaluation_logs_what_highway_env_evaluation_logs():
     """The evaluation on world=torch (2 worlds, 3 episodes: a world takes the next seed when its episode ends) writes
-    the per-tick log highway-env's evaluation writes on the same seeds, row for row (float64 world)."""
-    from forsim.envs.highway import make_env
-    from forsim.evaluate import run_episodes, run_episodes_batched
+    the per-tick log the evaluation on highway-env's worlds writes on the same seeds, row for row (float64 world)."""
+    from forsim.envs.batched import make_batched_env
+    from forsim.evaluate import run_episodes
     from forsim.models.planner import Planner
     from forsim.policy import TrafficPolicy
 
-    cfg = compose_cfg("budget=tiny")
+    cfg = compose_cfg("budget=tiny", "world=highway_env")
     torch.manual_seed(0)
     policy = TrafficPolicy(Planner.from_cfg(cfg.model).eval(), cfg.model, mode="greedy")
     seeds = [11, 12, 13]
-    expected = run_episodes(make_env(cfg, duration=2.0), policy, seeds, progress=False)
-    got = run_episodes_batched(_batched_env(("budget=tiny",), 2, duration=2.0), policy, seeds, progress=False)
+    expected = run_episodes(make_batched_env(cfg, 1, duration=2.0), policy, seeds, progress=False)
+    got = run_episodes(_batched_env(("budget=tiny",), 2, duration=2.0), policy, seeds, progress=False)
     assert got.columns.tolist() == expected.columns.tolist()
     exact = [c for c in expected.columns if expected[c].dtype.kind not in "f"]
     pd.testing.assert_frame_equal(got[exact], expected[exact])

@@ -66,15 +66,14 @@ def test_highway_env_worlds_clone_steps_on_as_the_original():
 
 
 @pytest.mark.parametrize("env", ["highway", "intersection"])
-def test_batched_evaluation_on_highway_env_worlds_logs_what_the_episode_loop_logs(env: str):
-    """The batched evaluation loop on 2 highway-env worlds (3 episodes: a world takes the next seed when its episode
-    ends) writes the per-tick log the one-episode-at-a-time loop writes on the same seeds, row for row."""
-    import numpy as np
+def test_evaluation_side_by_side_logs_what_one_world_at_a_time_logs(env: str):
+    """The evaluation on 2 highway-env worlds side by side (3 episodes: a world takes the next seed when its episode
+    ends) writes the log one world playing the episodes in turn writes, row for row: each episode depends on its
+    seed alone."""
     import pandas as pd
 
     from forsim.envs.batched import make_batched_env
-    from forsim.envs.highway import make_env
-    from forsim.evaluate import run_episodes, run_episodes_batched
+    from forsim.evaluate import run_episodes
     from forsim.models.planner import Planner
     from forsim.policy import TrafficPolicy
 
@@ -82,10 +81,7 @@ def test_batched_evaluation_on_highway_env_worlds_logs_what_the_episode_loop_log
     torch.manual_seed(0)
     policy = TrafficPolicy(Planner.from_cfg(cfg.model).eval(), cfg.model, mode="greedy")
     seeds = [11, 12, 13]
-    expected = run_episodes(make_env(cfg, duration=3.0), policy, seeds, progress=False)
-    got = run_episodes_batched(make_batched_env(cfg, 2, duration=3.0), policy, seeds, progress=False)
-    assert got.columns.tolist() == expected.columns.tolist()
-    exact = [c for c in expected.columns if expected[c].dtype.kind not in "f"]
-    pd.testing.assert_frame_equal(got[exact], expected[exact])
-    floats = [c for c in expected.columns if c not in exact]
-    np.testing.assert_allclose(got[floats].to_numpy(float), expected[floats].to_numpy(float), atol=1e-4)
+    expected = run_episodes(make_batched_env(cfg, 1, duration=3.0), policy, seeds, progress=False)
+    got = run_episodes(make_batched_env(cfg, 2, duration=3.0), policy, seeds, progress=False)
+    assert expected.episode.unique().tolist() == [0, 1, 2] and (expected.role == "cbv").any()
+    pd.testing.assert_frame_equal(got, expected)

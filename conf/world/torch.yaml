@@ -1,6 +1,6 @@
 # The real domain in batched torch (forsim.envs.torch_world): highway-env's IDM + MOBIL traffic, E worlds
-# stepped as one tensor program on `device`; it covers env=highway and env=merge (straight and sine lanes, the
-# merge's obstacle), not the junctions.
+# stepped as one tensor program on `device`; it covers every scenario (straight, sine and circular lanes, the
+# merge's obstacle, routes, the intersection's priority rules) and env=mix.
 # The driving logs (either demos domain) and the evaluation run on it, `batch` episodes at a time, and the
 # fine-tuning collects from budget.finetune.torch_worlds worlds at once.
 name: torch

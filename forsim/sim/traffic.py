@@ -350,10 +350,12 @@ def steering_control(traffic: Traffic, road: Road, lon: torch.Tensor, lat: torch
     command = -KP_LATERAL * target_lat
     heading_ref = heading + torch.asin((command / speed).clamp(-1, 1)).clamp(-math.pi / 4, math.pi / 4)
     rate = KP_HEADING * wrap_to_pi(heading_ref - traffic.yaw)
-    # atan(2 tan(asin(c))) as atan2(2 c, sqrt(1 - c^2)): at a saturated |c| = 1, float32's asin rounds to just past
-    # pi/2, where tan changes sign; highway-env's float64 lands just short of it (a full +-MAX_STEERING_ANGLE turn)
+    # atan(2 tan(asin(c))) as atan(2 c / sqrt(1 - c^2)): at a saturated |c| = 1, float32's asin rounds to just past
+    # pi/2, where tan changes sign; highway-env's float64 lands just short of it (a full +-MAX_STEERING_ANGLE turn),
+    # as atan(+-inf) does. Not atan2: torch's CPU atan2 rounds by the element's place in the tensor (vector body or
+    # scalar tail), and a copied world must step bit for bit as its original wherever it sits in the batch.
     c = (HALF_LENGTH / speed * rate).clamp(-1, 1)
-    steer = torch.atan2(2 * c, torch.sqrt((1 - c * c).clamp_min(0)))
+    steer = torch.atan(2 * c / torch.sqrt((1 - c * c).clamp_min(0)))
     return steer.clamp(-MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
 
 
