@@ -110,6 +110,30 @@ def _forward_memory_child(args: argparse.Namespace) -> None:
                           returns_finite=bool(out["returns"].isfinite().all()))))
 
 
+def _flop_floor(planner, scene, center, cfg, planner_rows: dict, B: int) -> None:
+    """Print the planner's FLOPs per featurized row on the real states, the share of them that encodes the map (lane
+    polylines and reference lines: what a re-plan could at best reuse), and for each timed pair the planner's time
+    per state at this machine's fp32 matmul rate (a floor: the matmuls alone, at the rate of large ones)."""
+    from forsim.bench.common import count_flops, matmul_rate
+    from forsim.features import featurize
+    from forsim.models.planner import trim_padding
+
+    f = trim_padding(featurize(scene, center, cfg.model))
+    with torch.inference_mode():
+        total = count_flops(lambda: planner._forward(f)) / B
+        lanes = count_flops(lambda: planner.encoder.lane(f["lanes"], f["lane_point_valid"], f["lane_attr"])) / B
+        refs = count_flops(lambda: planner.ref_encoder(f["refs"], f["ref_point_valid"], f["ref_attr"])) / B
+    rate = matmul_rate()
+    print(f"planner: {total / 1e6:.2f} MFLOP per row, of which the map's encoding {(lanes + refs) / total:.0%} "
+          f"(lanes {lanes / 1e6:.2f}, reference lines {refs / 1e6:.2f}); this machine's fp32 matmul rate "
+          f"{rate / 1e9:.1f} GFLOP/s")
+    for name, (rows, sec) in planner_rows.items():
+        if rows:
+            floor = rows / B * total / rate * 1e3
+            print(f"  {name}: {rows / B:.1f} planner rows per state, at the matmul rate {floor:.1f} ms per state "
+                  f"(measured in all {sec / B * 1e3:.1f})")
+
+
 def run(args: argparse.Namespace) -> None:
     """Forward simulation per collected real state for every paradigm pair, against one real
     highway-env decision step; the batched simulator against the per-branch loop; peak memory."""
@@ -140,8 +164,12 @@ def run(args: argparse.Namespace) -> None:
           f"Scene export, mean of {args.B}+): {step_s * 1e3:.1f} ms")
     print(f"{'pair':<34} {'ms/state':>9} {'x step':>7} {'total s':>8} {'featurize':>9} {'planner':>8} "
           f"{'predictor':>9} {'planner rows':>12}")
-    batched = {}
+    batched, planner_rows = {}, {}
     periods = [p for p in args.replan_periods.split(",") if p] or [""]
+
+    def name_of(label: str, period: str) -> str:
+        return f"{label} @{period}s" if period else label
+
     for label in labels:
         for period in periods:
             sim = _forward_sim(args.model, label, planner, predictor, args.env, period)
@@ -152,10 +180,13 @@ def run(args: argparse.Namespace) -> None:
             if period == periods[0]:
                 batched[label] = (out, sec)
             s = sim.stats
-            name = f"{label} @{period}s" if period else label
+            planner_rows[name_of(label, period)] = (s["planner_rows"], sec)
+            name = name_of(label, period)
             print(f"{name:<34} {sec / args.B * 1e3:>9.1f} {sec / args.B / step_s:>7.2f} {sec:>8.2f} "
                   f"{s['featurize_s']:>9.2f} {s['planner_s']:>8.2f} {s['predictor_s']:>9.2f} "
                   f"{s['planner_rows']:>12}", flush=True)
+
+    _flop_floor(planner, scene, center, cfg, planner_rows, args.B)
 
     # The per-branch loop on the first states: float32 timings per branch against the batched run at B
     # states; equality checked in float64 (float32 results differ by the networks' batch-size-dependent
