@@ -21,7 +21,7 @@ def _envs(env: str, batch: int, seed: int):
     return cfg, batched, [make_env(cfg, seed=seed + e) for e in range(batch)]
 
 
-@pytest.mark.parametrize("env", ["highway", "intersection"])
+@pytest.mark.parametrize("env", [pytest.param("highway", marks=pytest.mark.slow), "intersection"])
 def test_batched_env_on_highway_env_worlds_is_traffic_env_world_by_world(env: str):
     """World e of the batched env on highway-env worlds, from seed s + e, gives TrafficEnv's observations, CBV slots,
     rewards and dones on s + e, decision step by decision step (the episodes that end start the next seeds)."""
@@ -65,7 +65,7 @@ def test_highway_env_worlds_clone_steps_on_as_the_original():
     assert copy.frame.tolist() == [19, 19] and worlds.seeds.tolist() == [3, 4]
 
 
-@pytest.mark.parametrize("env", ["highway", "intersection"])
+@pytest.mark.parametrize("env", [pytest.param("highway", marks=pytest.mark.slow), "intersection"])
 def test_evaluation_side_by_side_logs_what_one_world_at_a_time_logs(env: str):
     """The evaluation on 2 highway-env worlds side by side (3 episodes: a world takes the next seed when its episode
     ends) writes the log one world playing the episodes in turn writes, row for row: each episode depends on its
