@@ -32,7 +32,7 @@ import dataclasses
 import logging
 import multiprocessing
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -45,8 +45,7 @@ from tqdm.auto import tqdm
 from forsim.budget import SEED_OFFSETS, SEED_STRIDE, SEEDS_PER_KIND, stage_problems
 from forsim.cache import CorruptCacheError, cached, config_hash, entry_path
 from forsim.checks import check
-from forsim.envs.mix import make_world, scene_shape
-from forsim.envs.world import World
+from forsim.envs.mix import scene_shape
 from forsim.plain import to_plain
 from forsim.scene import MAX_BRANCHES, N_AGENT_FEATURES, ROUTE_LANES, Scene
 
@@ -76,26 +75,6 @@ def episode_seeds(kind: str, seed: int, n: int) -> list[int]:
     return [base + i for i in range(n)]
 
 
-def _episode(world: World, seed: int, duration: float, horizon: int):
-    """Run one all-IDM episode: recorded scenes, their frames, and every frame's vehicle states."""
-    world.reset(seed)
-    fpd = world.frames_per_decision
-    record_end = round(duration / world.dt)  # record frames f < record_end, f % fpd == 0
-    last_step_frame = ((record_end - 1) // fpd) * fpd
-    states = [world.state()]
-    scenes, step_frames = [], []
-    while True:
-        failed = world.av.crashed or not world.av.on_road
-        if not failed and world.frame % fpd == 0 and world.frame < record_end:
-            scenes.append(world.scene())
-            step_frames.append(world.frame)
-        if failed or world.frame >= last_step_frame + horizon:
-            break
-        world.step_frame()
-        states.append(world.state())
-    return scenes, np.array(step_frames, dtype=np.int64), states
-
-
 def _futures(scenes: list[Scene], step_frames: np.ndarray, states, horizon: int):
     """``future [S, N, T, F]``, ``future_valid [S, N, T]`` from every frame's ``(ids, rows)``."""
     n_frames = len(states)
@@ -116,28 +95,34 @@ def _futures(scenes: list[Scene], step_frames: np.ndarray, states, horizon: int)
     return future, valid
 
 
-def _episode_logs(world, episode: int, seed: int, duration: float, horizon: int) -> dict | None:
-    """One episode's logs as plain NumPy arrays (``scene`` a dict of the Scene's fields), or None if it
-    recorded no decision step. NumPy, not tensors: a worker process hands it back by pickling."""
-    scenes, step_frames, states = _episode(world, int(seed), duration, horizon)
-    if not scenes:
-        return None
-    future, valid = _futures(scenes, step_frames, states, horizon)
-    stacked, S = torch.stack(scenes), len(scenes)
-    return {
-        "scene": {name: getattr(stacked, name).numpy() for name in _scene_fields()},
-        "future": future, "future_valid": valid,
-        "episode": np.full(S, episode, np.int64), "step": step_frames // world.frames_per_decision,
-        "seed": np.full(S, int(seed), np.int64),
-    }
+def log_frames(env_cfg: Mapping, duration: float, horizon: int) -> int:
+    """The frames an episode's logs may step: to its last decision frame before ``duration`` [s], then ``horizon``
+    more (the last Scene's future), plus the first."""
+    fpd = round(float(env_cfg["decision_period"]) / float(env_cfg["dt"]))
+    return ((round(duration / float(env_cfg["dt"])) - 1) // fpd + 1) * fpd + horizon + 1
+
+
+def _episode_logs(worlds, episode: int, seed: int, duration: float, horizon: int) -> dict | None:
+    """One episode's logs as plain NumPy arrays (``scene`` a dict of the Scene's fields), or None if it recorded no
+    decision step, played on ``worlds`` (one highway-env world, ``forsim.envs.worlds.HighwayEnvWorlds``) as the
+    batched world's are (:func:`_batched_episodes`). NumPy, not tensors: a worker process hands it back by pickling."""
+    worlds.reset([int(seed)])
+    return _batched_episodes(worlds, [int(seed)], [episode], duration, horizon)[0]
 
 
 _WORKER: dict = {}  # a log-building worker process's own world and settings (_init_worker)
 
 
+def _highway_env_world(env_cfg: Any, duration: float, horizon: int, domain: Any):
+    from forsim.envs.worlds import HighwayEnvWorlds
+
+    return HighwayEnvWorlds(env_cfg, batch=1, duration=duration, domain=domain,
+                            max_frames=log_frames(env_cfg, duration, horizon))
+
+
 def _init_worker(env_cfg: Any, duration: float, horizon: int, domain: Any) -> None:
     torch.set_num_threads(1)
-    _WORKER.update(world=make_world(env_cfg, duration=duration, domain=domain), duration=duration, horizon=horizon)
+    _WORKER.update(world=_highway_env_world(env_cfg, duration, horizon, domain), duration=duration, horizon=horizon)
 
 
 def _worker_episode(episode: int, seed: int) -> dict | None:
@@ -155,7 +140,7 @@ def build_demos(
     bar = tqdm(total=len(seeds), desc="driving logs", unit="episode", disable=not progress)
     workers = max(1, min(int(workers), len(seeds)))
     if workers == 1:
-        world = make_world(env_cfg, duration=duration, domain=domain)
+        world = _highway_env_world(env_cfg, duration, horizon, domain)
         episodes = []
         for episode, seed in enumerate(seeds):
             episodes.append(_episode_logs(world, episode, int(seed), duration, horizon))
@@ -193,9 +178,7 @@ def batched_episode_logs(env_cfg: Any, seeds: Sequence[int], duration: float, ho
     unrecorded until the batch's last one is. ``domain``: ``cfg.demos`` (None: the world's own drivers)."""
     from forsim.envs.torch_world import DTYPES, TorchWorld
 
-    env = to_plain(env_cfg)
-    frames = ((round(duration / float(env["dt"])) - 1) // round(float(env["decision_period"]) / float(env["dt"])) + 1) \
-        * round(float(env["decision_period"]) / float(env["dt"])) + horizon + 1
+    frames = log_frames(to_plain(env_cfg), duration, horizon)
 
     out: list[dict | None] = []
     bar = tqdm(total=len(seeds), desc="driving logs (torch)", unit="episode", disable=not progress)

@@ -76,7 +76,8 @@ class HighwayEnvWorlds:
     Args:
         env_cfg: ``cfg.env``; batch: E; duration: episode length [s] (default ``env_cfg.duration``); domain: the
             driving logs' domain (``cfg.demos``, as ``World``'s); dtype, device: of the exported tensors (the
-            vehicles' own state is highway-env's float64).
+            vehicles' own state is highway-env's float64); max_frames: the frames an episode may run (default its
+            duration's), which sizes the intersection's slots.
 
     The slots are sized as ``TorchWorld``'s (:func:`forsim.envs.torch_world.episode_slots`), so both export the
     same shapes.
@@ -87,7 +88,7 @@ class HighwayEnvWorlds:
     drivers = None
 
     def __init__(self, env_cfg: Any, batch: int, duration: float | None = None, domain: Mapping | None = None,
-                 dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"):
+                 dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu", max_frames: int | None = None):
         from forsim.envs.mix import make_world
         from forsim.envs.torch_world import episode_slots, world_kinds
 
@@ -97,7 +98,7 @@ class HighwayEnvWorlds:
         first = self.worlds[0]
         self.dt, self.frames_per_decision = first.dt, first.frames_per_decision
         kinds = world_kinds(cfg, to_plain(domain) if domain is not None else {}, duration)
-        self.capacity, _ = episode_slots(kinds, self.dt, self.frames_per_decision)
+        self.capacity, _ = episode_slots(kinds, self.dt, self.frames_per_decision, max_frames)
         self.seeds = torch.full((self.E,), -1, dtype=torch.int64)
         self.traffic = self._empty_traffic()
 
@@ -150,6 +151,20 @@ class HighwayEnvWorlds:
     def frame(self) -> torch.Tensor:
         """``[E]`` frames since each world's reset."""
         return torch.tensor([int(w.frame) for w in self.worlds], device=self.device)
+
+    def rows(self) -> torch.Tensor:
+        """``[E, N, F]`` float32: every vehicle's current ``AgentFeature`` row (``World.state``'s), zeros elsewhere."""
+        out = None
+        for e, world in enumerate(self.worlds):
+            ids, rows = world.state()
+            if out is None:
+                out = torch.zeros(self.E, self.capacity, rows.shape[-1], dtype=torch.float32)
+            out[e, torch.from_numpy(ids)] = torch.from_numpy(rows)
+        return out.to(self.device)
+
+    def av_on_road(self) -> torch.Tensor:
+        """``[E]`` bool: each AV on its lane (``vehicle.on_road``)."""
+        return torch.tensor([bool(w.av.on_road) for w in self.worlds], device=self.device)
 
     def on_road(self) -> torch.Tensor:
         out = torch.zeros(self.E, self.capacity, dtype=torch.bool)
