@@ -224,19 +224,18 @@ class HighwayEnvWorlds:
         for e, world in enumerate(self.worlds):
             if world.frame is None:
                 continue
-            for v in world.vehicles:
-                n = world._id(v)
-                if n >= N:
-                    raise RuntimeError(f"world {e}: vehicle id {n} past the {N} slots the worlds were sized for (the "
-                                       "episode ran past its duration)")
-                action = getattr(v, "action", None) or {}
-                rows[e, n] = (*v.position, v.heading, v.speed, action.get("acceleration", 0.0),
-                              action.get("steering", 0.0), getattr(v, "target_speed", v.speed), v.crashed)
-                alive[e, n] = True
-        t = self._empty_traffic()
+            ids = world.ids()
+            if len(ids) and ids.max() >= N:
+                raise RuntimeError(f"world {e}: vehicle id {ids.max()} past the {N} slots the worlds were sized for "
+                                   "(the episode ran past the frames it was sized for: max_frames)")
+            rows[e, ids] = [(v.position[0], v.position[1], v.heading, v.speed, v.action.get("acceleration", 0.0),
+                             v.action.get("steering", 0.0), getattr(v, "target_speed", v.speed), v.crashed)
+                            for v in world.vehicles]
+            alive[e, ids] = True
         values = torch.from_numpy(rows).to(self.dtype)
+        t = self._empty_traffic()
         for k, name in enumerate(("x", "y", "yaw", "speed", "acc", "steer", "target_speed")):
-            setattr(t, name, values[..., k].contiguous())
+            setattr(t, name, values[..., k])
         t.crashed = torch.from_numpy(rows[..., 7] > 0.5)
         t.alive = torch.from_numpy(alive)
-        self.traffic = t.to(self.device)
+        self.traffic = t if self.device.type == "cpu" else t.to(self.device)
