@@ -146,3 +146,24 @@ def test_batched_cbv_selection_along_routes_is_cbv_selectors():
         one.fill(xy[0, 0].numpy(), float(tw.av_lane_heading()[0]), vel[0, 0].numpy(), ids, xy[0, ids].numpy(),
                  vel[0, ids].numpy(), a, paths=paths[0, ids].numpy(), av_path=paths[0, 0].numpy(), path_step=0.5)
         assert slots[0].tolist() == one.slots.tolist(), seed
+
+
+def test_every_drawn_roundabout_road_fits_the_worlds_tables():
+    """demos=human draws each roundabout's ring radius (16, 24 or 28 m) and lanes (1 or 2): a smaller ring has longer
+    lanes to table (72 points at 16 m and one lane, 55 at 28 m and two), so the world sizes its tables by every
+    extreme road, not by the largest draws; 100 episodes' roads reset into one world and keep their lengths."""
+    from forsim.envs.torch_world import road_arrays
+    from forsim.plain import to_plain
+
+    cfg = compose_cfg("env=roundabout", "demos=human")
+    tw = TorchWorld(cfg.env, batch=50, domain=to_plain(cfg.demos), duration=1.0)
+    assert tw.table_points > road_arrays("roundabout", tw.kinds[0].largest)["arc_s"].shape[1]
+    radii = set()
+    for start in range(0, 100, 50):
+        tw.reset(range(start, start + 50))
+        radii |= {tw._configs[e]["roundabout_radius"] for e in range(50)}
+        for e in range(0, 50, 7):
+            own = road_arrays("roundabout", tw._configs[e])
+            n = int(own["valid"].sum())
+            assert torch.allclose(tw.road.length[e, :n].double(), torch.as_tensor(own["length"][:n]).double())
+    assert radii == {16, 24, 28}

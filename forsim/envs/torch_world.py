@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import itertools
 import math
 import types
 from collections.abc import Mapping, Sequence
@@ -232,8 +233,9 @@ def _padded_road(scenario: str, key: tuple, slots: int, points: int, obstacles: 
 class _Kind:
     """One scenario a :class:`TorchWorld` plays (``env=mix``: each of its own, ``forsim.envs.mix``): its name, its
     highway-env ``config``, the driving logs' road draws (``road_spec``), the episode length ``duration`` [s], the lane
-    export's ``spacing`` [m], ``crop_back`` [m] and ``points``, ``cbv_routes`` and the ``largest`` road any episode
-    may draw (which sizes the worlds)."""
+    export's ``spacing`` [m], ``crop_back`` [m] and ``points``, ``cbv_routes``, the ``largest`` road any episode
+    may draw (its counts size the vehicle slots and routes) and the ``extreme_roads`` (every combination of the
+    draws' extremes: their lane tables size the worlds' roads)."""
 
     def __init__(self, name: str, cfg: Mapping, road_spec: Mapping, duration: float | None):
         from forsim.envs.world import lane_points
@@ -246,11 +248,18 @@ class _Kind:
         self.spacing, self.crop_back = float(scene["lane_spacing"]), float(scene["crop_back"])
         self.points = lane_points(scene)
         self.cbv_routes = bool(cfg.get("cbv_routes", False))
-        largest = {**self.config, **{k: _largest(v) for k, v in self.road_spec.items()}}
+        self.largest = self._road({k: _largest(v) for k, v in self.road_spec.items()})
+        # a road's tables need not grow with its keys (a smaller ring has longer access lanes): every extreme road
+        self.extreme_roads = [self._road(dict(zip(self.road_spec, values, strict=True)))
+                              for values in itertools.product(*(_extremes(v) for v in self.road_spec.values()))]
+
+    def _road(self, draws: Mapping) -> dict:
+        """The highway-env config of a road with the domain's ``draws`` (counts as ints)."""
+        config = {**self.config, **draws}
         for key in ("lanes_count", "vehicles_count", "roundabout_lanes", "initial_vehicle_count"):
-            if key in largest:
-                largest[key] = int(largest[key])
-        self.largest = largest
+            if key in config:
+                config[key] = int(config[key])
+        return config
 
     def capacity(self, decisions: int) -> int:
         """The vehicle slots an episode of at most ``decisions`` decision steps needs: the AV and the spawned ones
@@ -603,6 +612,16 @@ ROUTED = ("roundabout", "intersection")  # the scenarios whose vehicles have rou
 EXTRA_VEHICLES = {"highway": 1, "merge": 2, "roundabout": 1, "intersection": 1}
 
 
+def _extremes(spec: Any) -> list:
+    """The values of a ``conf/demos`` distribution (or a constant) that bound the roads it draws: every value of a
+    choice, the ends of a range."""
+    if not isinstance(spec, Mapping):
+        return [spec if isinstance(spec, str) else float(spec)]
+    if spec["dist"] == "choice":
+        return [v if isinstance(v, str) else float(v) for v in spec["values"]]
+    return [float(spec["low"]), float(spec["high"])]
+
+
 def _largest(spec: Any) -> Any:
     """The largest value a ``conf/demos`` distribution (or a constant) can draw (capacities of the worlds); of a
     choice of names (the intersection's destination), the first: names size nothing."""
@@ -789,7 +808,7 @@ class TorchWorld:
         # The largest road any episode may draw fixes the lane slots, table points and obstacles of every world's
         # road. One table point more than the largest road's: a lane's length from its drawn end points may round
         # just past a whole number of CURVED_SAMPLE_STEPs (80.00000000000001 m), which takes one point more.
-        biggest = [road_arrays(k.name, k.largest) for k in self.kinds]
+        biggest = [road_arrays(k.name, road) for k in self.kinds for road in k.extreme_roads]
         self.lane_slots = max(int(b["valid"].sum()) for b in biggest)
         self.table_points = max(b["arc_s"].shape[1] for b in biggest) + 1
         self.obstacles = max(len(b["obstacle_valid"]) for b in biggest)
