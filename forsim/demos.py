@@ -53,8 +53,9 @@ log = logging.getLogger(__name__)
 
 # Bump when the logs' content or layout changes: old cache files then fail to load. 2: Scene.lane_branches;
 # 3: no U-turn successors at the intersection's outer nodes; 4: Scene.agent_route, the road draws per scenario;
-# 5: lanes equally far from the AV (to 1e-9 m) keep their map order in the Scene (LANE_RANK_DECIMALS).
-DEMOS_VERSION = 5
+# 5: lanes equally far from the AV (to 1e-9 m) keep their map order in the Scene (LANE_RANK_DECIMALS); 6: the
+# batched world's float32 saturated steering keeps its sign (the roundabout's logs on world=torch change).
+DEMOS_VERSION = 6
 
 
 def episode_seeds(kind: str, seed: int, n: int) -> list[int]:
