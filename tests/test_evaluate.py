@@ -67,11 +67,12 @@ def test_evaluation_scores_the_runs_reward_model(tiny_pretrained, cache_dir, tmp
 
 
 @pytest.mark.slow
-def test_evaluation_in_worker_processes_logs_what_one_process_does(tiny_cfg, tiny_pretrained):
-    # Each episode depends on its seed alone: two processes give the same log, in episode order.
+def test_evaluation_in_worker_processes_logs_what_one_process_does(cache_dir, tiny_pretrained):
+    # Each episode depends on its seed alone: two processes (highway-env's worlds; the torch world plays them side by
+    # side in one) give the same log, in episode order.
     from forsim.evaluate import play_evaluation
 
-    cfg = _short(tiny_cfg, 3, 2.0)
+    cfg = _short(compose_cfg("budget=tiny", "world=highway_env", f"cache_dir={cache_dir}"), 3, 2.0)
     seeds = episode_seeds("eval", int(cfg.seed), 3)
     one = play_evaluation(cfg, tiny_pretrained.planner.eval(), seeds, workers=1)
     two = play_evaluation(cfg, tiny_pretrained.planner.eval(), seeds, workers=2)
