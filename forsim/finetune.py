@@ -3,7 +3,8 @@
 Per iteration:
 
 1. the old policy <- the policy (only the scoring head differs from the pre-trained planner);
-2. a ``torchrl.collectors.Collector`` drives ``TrafficEnv`` for ``budget.finetune.steps_per_iteration``
+2. a ``torchrl.collectors.Collector`` drives ``BatchedTrafficEnv`` (``budget.finetune.torch_worlds`` worlds, on either
+   world: ``forsim.envs.worlds``) for ``budget.finetune.steps_per_iteration``
    real decision steps, the CBVs executing the candidate chosen by the algorithm's acting rule
    (``cfg.algo.act``: greedy or sampled);
 3. the collected batch is turned into one row per (step, occupied CBV slot) with what the algorithm
@@ -209,7 +210,7 @@ class FineTuner(Checkpointed):
             self.pred_opt = self.make_optimizer(self.predictor.parameters())
         # The real step's reward: the algo's own (cfg.algo.step_reward, a reward config) or the run's.
         reward = a.get("step_reward") or cfg.reward
-        # world=torch: budget.finetune.torch_worlds worlds at once
+        # budget.finetune.torch_worlds worlds at once, on either world
         self.env = make_closed_loop_env(cfg, int(cfg.budget.finetune.torch_worlds), reward=reward)
         self.policy = TrafficPolicy(self.old_planner, m, mode=a.get("act", "greedy"))
         # collection=continuous on the batched world: its episodes go on from one iteration to the next

@@ -85,3 +85,32 @@ def test_evaluation_side_by_side_logs_what_one_world_at_a_time_logs(env: str):
     got = run_episodes(make_batched_env(cfg, 2, duration=3.0), policy, seeds, progress=False)
     assert expected.episode.unique().tolist() == [0, 1, 2] and (expected.role == "cbv").any()
     pd.testing.assert_frame_equal(got, expected)
+
+
+def test_highway_env_worlds_running_episodes_survive_a_checkpoint(tmp_path):
+    """A fine-tuning checkpoint keeps the collector's running episodes (``episodes_state``): saved and loaded into a
+    new env on highway-env's worlds, they step on as the original's do, CBV slots, rewards and observations."""
+    from torchrl.envs.utils import step_mdp
+
+    from forsim.envs.highway import constant_velocity_action
+
+    cfg, env, _ = _envs("intersection", 2, seed=3)
+    horizon = int(cfg.model.horizon)
+
+    def act(td):
+        td[("agents", "action")] = torch.stack([constant_velocity_action(td[e], horizon) for e in range(2)])
+        return td
+
+    td = env.reset()
+    for _ in range(4):
+        td = step_mdp(env.step(act(td)))
+    torch.save(env.episodes_state(), tmp_path / "episodes.pt")
+    _, other, _ = _envs("intersection", 2, seed=99)
+    other.load_episodes_state(torch.load(tmp_path / "episodes.pt", weights_only=False))
+    otd = other.reset()  # a new collector's reset: the loaded episodes go on
+    assert torch.equal(otd["scene", "agents"], td["scene", "agents"])
+    for _ in range(4):
+        out, oout = env.step(act(td)), other.step(act(otd))
+        for key in (("next", "scene", "agents"), ("next", "agents", "reward"), ("next", "agents", "vehicle_id")):
+            assert torch.equal(out[key], oout[key]), key
+        td, otd = step_mdp(out), step_mdp(oout)

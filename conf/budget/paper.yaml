@@ -17,7 +17,7 @@ pretrain:
 finetune:
   iterations: 100
   steps_per_iteration: 2048
-  torch_worlds: 64        # on world=torch: worlds collected from at once (steps_per_iteration / this each)
+  torch_worlds: 64        # worlds collected from at once, on either world (steps_per_iteration / this each)
   batch_size: 256            # rows per fine-tuning mini-batch (algo.batch_size): RIFT's 256 (its buffer of 4,096
                           # is about one iteration's rows here: 2048 steps x 2 CBV slots)
 probe:                   # held-out states on which fine-tuning's movement is measured (forsim.probe)

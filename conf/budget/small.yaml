@@ -17,7 +17,7 @@ pretrain:
 finetune:
   iterations: 8
   steps_per_iteration: 128
-  torch_worlds: 16        # on world=torch: worlds collected from at once (steps_per_iteration / this each)
+  torch_worlds: 16        # worlds collected from at once, on either world (steps_per_iteration / this each)
   batch_size: 16             # rows per fine-tuning mini-batch (algo.batch_size): about 256 rows an iteration
                           # in 16, RIFT's 16 mini-batches a pass over its 4,096-row buffer (256 x 16)
 probe:                   # held-out states on which fine-tuning's movement is measured (forsim.probe)

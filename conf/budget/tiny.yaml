@@ -15,7 +15,7 @@ pretrain:
 finetune:
   iterations: 1
   steps_per_iteration: 8  # real decision steps collected per iteration
-  torch_worlds: 2         # on world=torch: worlds collected from at once (steps_per_iteration / this each)
+  torch_worlds: 2         # worlds collected from at once, on either world (steps_per_iteration / this each)
   batch_size: 16             # rows per fine-tuning mini-batch (algo.batch_size reads it)
 probe:                   # held-out states on which fine-tuning's movement is measured (forsim.probe)
   episodes: 1

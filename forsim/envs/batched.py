@@ -136,17 +136,11 @@ def make_batched_env(cfg, batch: int | None = None, **kwargs) -> BatchedTrafficE
                              dtype=DTYPES[cfg.world.dtype])
 
 
-def make_closed_loop_env(cfg, batch: int, **kwargs):
-    """The closed-loop env of the run's real domain: ``batch`` worlds side by side
-    (:func:`make_batched_env`) on ``world=torch``, else one highway-env ``TrafficEnv``
-    (``forsim.envs.highway.make_env``); ``kwargs`` as theirs (``reward``, ``duration``, ...)."""
-    from omegaconf import OmegaConf
-
-    from forsim.envs.highway import make_env
-
-    if OmegaConf.select(cfg, "world.name") == "torch":
-        return make_batched_env(cfg, batch=batch, **kwargs)
-    return make_env(cfg, **kwargs)
+def make_closed_loop_env(cfg, batch: int, **kwargs) -> BatchedTrafficEnv:
+    """The closed-loop env of the run's real domain: ``batch`` worlds side by side (:func:`make_batched_env`), the
+    batched torch world's on ``world=torch``, highway-env's stepped in turn on ``world=highway_env``; ``kwargs`` as
+    its (``reward``, ``duration``, ...)."""
+    return make_batched_env(cfg, batch=batch, **kwargs)
 
 
 class BatchedTrafficEnv(EnvBase):

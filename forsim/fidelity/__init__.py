@@ -166,6 +166,8 @@ def _closed_loop(cfg, planner, reward, aligned, episodes: int, states: int, step
     """1. The greedy closed loop on the bench's seeds, ``steps`` decision steps (default the probe duration) and a
     horizon's run-out; on ``world=torch``, Stage B's copies at about ``states`` of its states. Returns the batch
     ``[E, S]``, the Stage B states (:class:`_StageB`) and the frames per decision step."""
+    from omegaconf import OmegaConf
+
     from forsim.envs.batched import make_closed_loop_env
     from forsim.envs.highway import GROUP
     from forsim.policy import TrafficPolicy
@@ -175,7 +177,7 @@ def _closed_loop(cfg, planner, reward, aligned, episodes: int, states: int, step
     if steps is None:
         steps = round(float(cfg.budget.probe.duration) / float(cfg.env.decision_period))
     policy = TrafficPolicy(planner.eval(), cfg.model, mode="greedy")
-    stage_b = _StageB(batched=bool(env.batch_size))
+    stage_b = _StageB(batched=OmegaConf.select(cfg, "world.name") == "torch")  # copies of highway-env's: too slow
     on_state = None
     if stage_b.batched and states > 0:
         snapshots = _snapshot_steps(steps)

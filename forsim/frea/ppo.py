@@ -3,7 +3,7 @@
 Per iteration (``budget.frea.iterations``; on ``world=torch`` the keys of ``budget.frea.torch`` replace
 ``budget.frea``'s, :func:`forsim.frea.feasibility.frea_budget`):
 
-1. a ``torchrl.collectors.Collector`` drives ``TrafficEnv`` (``cbv_control="direct"``) for
+1. a ``torchrl.collectors.Collector`` drives ``BatchedTrafficEnv`` (``cbv_control="direct"``) for
    ``budget.frea.steps_per_iteration`` decision steps, the CBVs sampling from the Gaussian policy
    (:class:`forsim.frea.policy.FREAPolicy`);
 2. one row per (step, occupied CBV slot) (:meth:`FREATrainer.rows`): the observation now and of the same
