@@ -83,6 +83,7 @@ def test_pretraining_reduces_the_held_out_loss(tiny_cfg, tiny_logs, tiny_pretrai
         assert tiny_pretrained.metrics[key] > 0
 
 
+@pytest.mark.slow
 def test_the_predictor_learns_what_it_is_shown(tiny_cfg, tiny_logs):
     """fit_predictor with its own optimiser and clip: on the samples it trains on, its loss falls well below the
     untrained predictor's (constant velocity plus a zero residual)."""

@@ -207,6 +207,7 @@ def test_constants_are_highway_envs():
     assert reg.prediction_times().numpy().tolist() == np.arange(0.25, 3, 0.25).tolist()
 
 
+@pytest.mark.slow
 def test_lane_priorities_are_highway_envs():
     roads, keys = states()
     network = roads[0].network
