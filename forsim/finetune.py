@@ -62,7 +62,7 @@ from forsim.checkpoint import Checkpointed
 from forsim.checks import check
 from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds
 from forsim.device import run_device
-from forsim.envs.batched import make_closed_loop_env
+from forsim.envs.batched import make_batched_env
 from forsim.envs.checks import collection_problems
 from forsim.envs.highway import GROUP
 from forsim.fidelity import stage_a_scalars
@@ -211,7 +211,7 @@ class FineTuner(Checkpointed):
         # The real step's reward: the algo's own (cfg.algo.step_reward, a reward config) or the run's.
         reward = a.get("step_reward") or cfg.reward
         # budget.finetune.torch_worlds worlds at once, on either world
-        self.env = make_closed_loop_env(cfg, int(cfg.budget.finetune.torch_worlds), reward=reward)
+        self.env = make_batched_env(cfg, int(cfg.budget.finetune.torch_worlds), reward=reward)
         self.policy = TrafficPolicy(self.old_planner, m, mode=a.get("act", "greedy"))
         # collection=continuous on the batched world: its episodes go on from one iteration to the next
         self.continuous = cfg.get("collection", "continuous") == "continuous" and hasattr(self.env, "carry_on")

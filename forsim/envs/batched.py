@@ -136,13 +136,6 @@ def make_batched_env(cfg, batch: int | None = None, **kwargs) -> BatchedTrafficE
                              dtype=DTYPES[cfg.world.dtype])
 
 
-def make_closed_loop_env(cfg, batch: int, **kwargs) -> BatchedTrafficEnv:
-    """The closed-loop env of the run's real domain: ``batch`` worlds side by side (:func:`make_batched_env`), the
-    batched torch world's on ``world=torch``, highway-env's stepped in turn on ``world=highway_env``; ``kwargs`` as
-    its (``reward``, ``duration``, ...)."""
-    return make_batched_env(cfg, batch=batch, **kwargs)
-
-
 class BatchedTrafficEnv(EnvBase):
     """``E`` worlds with PID-tracked or directly driven CBVs (module docstring). Args: those of ``TrafficEnv``
     (``cfg.env``'s keys, ``horizon``, ``reward``, ``seed``, ``pid``, ``cbv_control``, ``control_limits``) and

@@ -1142,30 +1142,30 @@ class TorchWorld:
             self._plan_again(handed_back)
         acting = t.alive & ~t.crashed & ~override
         wander = None if self.drivers is None else self.drivers.wander_step(acting)
-        # the pairwise steps (neighbours, the rules' conflicts, collisions) on the vehicles on the road only
+        # the frame on the vehicles on the road only (the pairwise steps: neighbours, the rules' conflicts, collisions),
+        # gathered once and scattered back once; the drivers' reaction reads every slot
         keep = on_road_first(t.alive)
         sub = functools.partial(take_slots, keep=keep)
-        decided, idm_acc, idm_steer = decide(sub(t), self.road, sub(acting), None if wander is None else sub(wander))
-        t = put_slots(t, keep, decided)
-        idm_acc, idm_steer = put_slots(t.acc, keep, idm_acc), put_slots(t.steer, keep, idm_steer)
+        tc, idm_acc, idm_steer = decide(sub(t), self.road, sub(acting), None if wander is None else sub(wander))
         if self.drivers is not None:
-            idm_acc = self.drivers.react(idm_acc, acting)
+            idm_acc = sub(self.drivers.react(put_slots(t.acc, keep, idm_acc), acting))
         # A crashed vehicle does not act: it keeps its last command (the bicycle's crash override applies).
-        new_acc = torch.where(acting, idm_acc, t.acc)
-        new_steer = torch.where(acting, idm_steer, t.steer)
+        acting_c = sub(acting)
+        new_acc = torch.where(acting_c, idm_acc, tc.acc)
+        new_steer = torch.where(acting_c, idm_steer, tc.steer)
         if acc is not None:
-            new_acc = torch.where(override, acc.to(self.dtype), new_acc)
-            new_steer = torch.where(override, steer.to(self.dtype), new_steer)
+            override_c = sub(override)
+            new_acc = torch.where(override_c, sub(acc.to(self.dtype)), new_acc)
+            new_steer = torch.where(override_c, sub(steer.to(self.dtype)), new_steer)
         self.road_steps += 1
         junction = "intersection" in self.kind_index
+        order = sub(self.order) if junction else None  # elsewhere the AV comes first
         if junction:  # RegulatedRoad.step: the rules, then Road.step
             due = (self.road_steps % regulation_period(self.dt) == 0) & self.kind_mask("intersection")
             if bool(due.any()):
-                speed, yielding = enforce_road_rules(sub(t), self.road, sub(self.yielding), due, sub(self.order))
-                t.target_speed = put_slots(t.target_speed, keep, speed)
+                tc.target_speed, yielding = enforce_road_rules(tc, self.road, sub(self.yielding), due, order)
                 self.yielding = put_slots(self.yielding, keep, yielding)
-        order = sub(self.order) if junction else None  # elsewhere the AV comes first
-        self.traffic = put_slots(t, keep, advance(sub(t), self.road, sub(new_acc), sub(new_steer), self.dt, order))
+        self.traffic = put_slots(t, keep, advance(tc, self.road, new_acc, new_steer, self.dt, order))
         self.overridden = override
 
     # --- the intersection's arrivals and departures ------------------------------------------------------

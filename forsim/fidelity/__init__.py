@@ -168,12 +168,12 @@ def _closed_loop(cfg, planner, reward, aligned, episodes: int, states: int, step
     ``[E, S]``, the Stage B states (:class:`_StageB`) and the frames per decision step."""
     from omegaconf import OmegaConf
 
-    from forsim.envs.batched import make_closed_loop_env
+    from forsim.envs.batched import make_batched_env
     from forsim.envs.highway import GROUP
     from forsim.policy import TrafficPolicy
 
     T = int(cfg.model.horizon)
-    env = make_closed_loop_env(cfg, batch=episodes, reward=reward)
+    env = make_batched_env(cfg, batch=episodes, reward=reward)
     if steps is None:
         steps = round(float(cfg.budget.probe.duration) / float(cfg.env.decision_period))
     policy = TrafficPolicy(planner.eval(), cfg.model, mode="greedy")

@@ -193,12 +193,12 @@ def collect_transitions(cfg: Any, progress: bool = False) -> TensorDict:
     closed-loop world,
     the AV rule-based and the CBVs driving random controls (so near-collision states are covered); only
     steps with a vehicle within ``feasibility.radius`` of the AV are kept."""
-    from forsim.envs.batched import make_closed_loop_env
+    from forsim.envs.batched import make_batched_env
     from forsim.frea.policy import FREAPolicy, collect, make_actor
 
     f = cfg.algo.feasibility
     budget = frea_budget(cfg)
-    env = make_closed_loop_env(cfg, int(budget["worlds"]))
+    env = make_batched_env(cfg, int(budget["worlds"]))
     env.set_seed(data_seed(cfg))
     limits = (float(cfg.algo.control_limits.acceleration), float(cfg.algo.control_limits.steering))
     policy = FREAPolicy(make_actor(cfg.algo.policy.hidden), limits, float(cfg.algo.goal_distance),

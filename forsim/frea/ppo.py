@@ -47,7 +47,7 @@ from tqdm.auto import tqdm
 from forsim.checkpoint import Checkpointed
 from forsim.checks import check
 from forsim.device import run_device
-from forsim.envs.batched import make_closed_loop_env
+from forsim.envs.batched import make_batched_env
 from forsim.envs.highway import GROUP
 from forsim.finetune import collection_seed, total_loss, truncate_scalars
 from forsim.frea.checks import frea_problems
@@ -107,7 +107,7 @@ class FREATrainer(Checkpointed):
         self.reward = FREAReward(**a.reward)
         limits = (float(a.control_limits.acceleration), float(a.control_limits.steering))
         self.policy = FREAPolicy(self.actor, limits, float(a.goal_distance), mode="sample").to(self.device)
-        self.env = make_closed_loop_env(cfg, int(self.budget["worlds"]))  # world=torch: budget.frea.torch.worlds
+        self.env = make_batched_env(cfg, int(self.budget["worlds"]))  # world=torch: budget.frea.torch.worlds
         self.logger: CSVLogger | None = None
 
     def greedy_policy(self) -> FREAPolicy:
