@@ -65,7 +65,7 @@ from pathlib import Path
 from forsim.cache import atomic_write
 from forsim.metrics import get_metric
 from forsim.rows import ROWS, Row, rows_of
-from forsim.tables.aggregate import Line, comparable, context_keys, lines_of, one_per_seed
+from forsim.tables.aggregate import Line, comparable, context_keys, env_order, lines_of, one_per_seed
 from forsim.tables.runs import OutputInRunFolder, Run, find_runs, output_folder
 from forsim.tables.stats import CONFIDENCE, Estimate, cell_interval, constant_episodes, paired_difference
 
@@ -303,7 +303,7 @@ def judge_all(runs: Sequence[Run], claims: Sequence[Claim] = CLAIMS) -> tuple[li
     ok = [r for r in runs if r.status == "ok"]
     warnings: list[str] = []
     groups = []
-    for env, budget in sorted({(r.table_env, r.budget) for r in ok}, key=lambda k: (str(k[0]), str(k[1]))):
+    for env, budget in sorted({(r.table_env, r.budget) for r in ok}, key=lambda k: (env_order(k[0]), str(k[1]))):
         members = [r for r in runs if (r.table_env, r.budget) == (env, budget)]
         seeds = sorted({r.seed for r in members if r.seed is not None and r.status == "ok"})
         context = context_keys([r for r in members if r.status != "skipped"])

@@ -223,3 +223,65 @@ def test_a_reference_row_added_to_a_table_is_not_part_of_the_lowest_among_claims
 
     others = {p.baseline.key for p in _lowest("II", "aligned+stepwise", "CPK")}
     assert extra.key not in others and len(others) == 4  # the paper's other four centre paradigms
+
+
+def write_mix_run(folder, choices, seed, cpk, scenarios):
+    """A finished ``env=mix`` run on ``world=torch`` (the tables label it ``mix@torch``): one evaluation episode per
+    entry of ``cpk`` (its CPK, parts ``(cpk, 1 km)``), of the scenario at the same place of ``scenarios``;
+    ``episode_metrics.csv`` with the scenario column, ``scenario_metrics.csv`` and ``metrics.csv``."""
+    import pandas as pd
+
+    from forsim.metrics import metric_keys
+
+    from .test_tables import make_run, write_episodes
+
+    make_run(folder, None, *choices, seed, world="torch", config={"env": {"name": "mix"}})
+    write_episodes(folder, [100 * seed + k for k in range(len(cpk))], {"CPK": cpk})
+    frame = pd.read_csv(folder / "episode_metrics.csv")
+    frame.insert(2, "scenario", scenarios)
+    frame.to_csv(folder / "episode_metrics.csv", index=False)
+    identity = {"experiment": None, "algo": choices[0], "rollout": choices[1], "others": choices[2], "demos": "human",
+                "env": "mix", "world": "torch", "budget": "small", "v_max": None, "seed": seed}
+    by_scenario = frame.groupby("scenario", sort=False)[list(metric_keys())].mean().reset_index()
+    pd.DataFrame([{**frame[list(metric_keys())].mean().to_dict(), **identity}]).to_csv(folder / "metrics.csv",
+                                                                                        index=False)
+    by_scenario.assign(**identity).to_csv(folder / "scenario_metrics.csv", index=False)
+
+
+def test_the_tables_paired_view_of_a_mix_is_the_claims_difference(tmp_path):
+    # A torch mix of two scenarios, two seeds of four paired episodes (highway, highway, roundabout, roundabout).
+    # ForSim's CPK is RIFT's + 1 on the highway episodes and - 3 on the roundabout ones: over the whole mix
+    # (what C1 judges) the paired difference is (1 + 1 - 3 - 3) / 4 = -1 in each seed, so -1; on the highway
+    # alone +1. The tables used to sort "mix/highway@torch" before "mix@torch" ("/" < "@"), so their first
+    # paired view read +1 where claims.md reads -1 for the same comparison.
+    sweep, scenarios = tmp_path / "sweep", ["highway", "highway", "roundabout", "roundabout"]
+    for seed in (0, 1):
+        rift = np.array([2.0, 4.0, 6.0, 8.0]) + seed
+        write_mix_run(sweep / f"rift_s{seed}", RIFT_SIM, seed, rift, scenarios)
+        write_mix_run(sweep / f"forsim_s{seed}", FORSIM_SIM, seed, rift + [1.0, 1.0, -3.0, -3.0], scenarios)
+
+    from forsim.claims import make_claims
+    from forsim.metrics import metric_keys
+    from forsim.tables import make_tables
+
+    report = make_tables([sweep], out=tmp_path / "tables", figures=False, curves=False, tables=["I"])
+    assert [v.result.env for v in report.views] == ["mix@torch", "mix/highway@torch", "mix/roundabout@torch"]
+    table = {v.result.env: v.cells["forsim"]["CPK"] for v in report.views}
+    assert table["mix@torch"].value == pytest.approx(-1.0) and table["mix/highway@torch"].value == pytest.approx(1.0)
+    assert table["mix/roundabout@torch"].value == pytest.approx(-3.0)
+
+    _, groups, _ = make_claims([sweep], out=tmp_path / "claims")
+    [group] = groups
+    c1 = next(res for res in group.results if res.claim.key == "C1")
+    claimed = next(e for part, e, _ in c1.parts if part.metric == "CPK")
+    assert group.env == "mix@torch" and claimed == table["mix@torch"]  # one function, one statistic
+    assert claimed.low < -1.0 < claimed.high and claimed.episodes == 8
+
+    # As written: tables.md's first paired view (the whole mix) shows claims.md's number and interval.
+    first_view = report.markdown.split("### Paired differences vs RIFT-Pluto")[1]
+    assert "(env=mix@torch, budget=small; seeds 0, 1)" in first_view.splitlines()[0]
+    row = next(x for x in first_view.splitlines() if x.startswith("| ForSim-Pluto (ours) |"))
+    cell = row.strip("|").split("|")[1 + metric_keys().index("CPK")].strip()
+    assert cell.startswith("-1.00 [")
+    claims_md = (tmp_path / "claims" / "claims.md").read_text()
+    assert f"CPK: ForSim-Pluto (ours) - RIFT-Pluto = {cell.rstrip('*')}: " in claims_md

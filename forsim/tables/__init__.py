@@ -49,11 +49,13 @@ The paired view (``aggregate.paired_view``): per table that has the row ``--base
 ``forsim.rows``, default ``rift``), every other line minus each baseline line of a config it agrees with
 (``aggregate.comparable``: the same value of every key both name) per metric, paired by seed and
 evaluation episode seed (the same scenarios driven by both rows), with its 95 % bootstrap interval
-(the pairs resampled within seeds) and ``*`` where the interval excludes 0. Where the baseline row has
-no run (or is not a row of the table) the view says so and is skipped.
+(the pairs resampled within seeds) and ``*`` where the interval excludes 0: the statistic ``forsim.claims``
+judges, by the same function (``stats.paired_difference``). Where the baseline row has no run (or is not a row of
+the table) the view says so and is skipped.
 
 Runs of ``env=mix`` are also broken down by scenario (``runs.scenario_runs``, unless ``--no-scenarios``):
-each table of the mix is followed by one per scenario (``env=mix/roundabout``, ...), its cells computed on
+each table of the mix (and its paired view) is followed by one per scenario (``env=mix/roundabout``, ...; on
+``world=torch``, ``env=mix/roundabout@torch`` after ``env=mix@torch``: ``aggregate.env_order``), its cells computed on
 that scenario's evaluation episodes alone (``scenario_metrics.csv``), and its paired view on the pairs of
 those episodes.
 

@@ -164,7 +164,17 @@ def choose_tables(runs: Sequence[Run], names: Sequence[str] | None = None
             most = max((covered[t.name] for t in candidates), default=0)
             candidates = complete or [t for t in candidates if covered[t.name] == most]
         chosen += [(t, env, budget) for t in candidates]
-    return sorted(chosen, key=lambda c: (TABLES.index(c[0]), str(c[1]), str(c[2])))
+    return sorted(chosen, key=lambda c: (TABLES.index(c[0]), env_order(c[1]), str(c[2])))
+
+
+def env_order(env: str | None) -> tuple[str, str, str]:
+    """The sort key of a table's env (``Run.table_env``): the env, then the world, a mix before its scenarios
+    (``mix@torch``, then ``mix/highway@torch``, ...: the package docstring's "each table of the mix is followed by
+    one per scenario"). A plain sort of the text would put ``mix/highway@torch`` before ``mix@torch`` (``/`` sorts
+    before ``@``), so that on ``world=torch`` a scenario's table and paired view came first and read as the mix's."""
+    name, _, world = str(env).partition("@")
+    base, _, scenario = name.partition("/")
+    return base, world, scenario
 
 
 # --- cells -----------------------------------------------------------------------------------------
