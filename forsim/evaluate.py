@@ -49,8 +49,7 @@ from forsim.cache import atomic_write
 from forsim.checks import check
 from forsim.demos import episode_seeds, process_workers, spawn_pool
 from forsim.device import run_device
-from forsim.envs.batched import make_batched_env
-from forsim.envs.highway import GROUP
+from forsim.envs.batched import GROUP, make_batched_env
 from forsim.envs.mix import is_mix
 from forsim.evallog import EVAL_LOG, write_eval_log
 from forsim.metrics import compute_metrics, episode_metrics

@@ -62,9 +62,8 @@ from forsim.checkpoint import Checkpointed
 from forsim.checks import check
 from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds
 from forsim.device import run_device
-from forsim.envs.batched import make_batched_env
+from forsim.envs.batched import GROUP, make_batched_env
 from forsim.envs.checks import collection_problems
-from forsim.envs.highway import GROUP
 from forsim.fidelity import stage_a_scalars
 from forsim.fidelity.real import real_collisions, real_futures
 from forsim.models.planner import Planner

@@ -1,4 +1,4 @@
-"""The traffic policy in closed loop: TrafficEnv observation -> every CBV slot's trajectory.
+"""The traffic policy in closed loop: BatchedTrafficEnv observation -> every CBV slot's trajectory.
 
 ``TrafficPolicy`` featurizes each occupied CBV slot of the observed Scene, runs the planner once for
 all slots, picks a candidate per slot with the acting rule (``greedy``: the highest score, as at
@@ -24,7 +24,7 @@ from torch import nn
 
 from forsim.algos.common import select_action
 from forsim.device import policy_call
-from forsim.envs.highway import GROUP
+from forsim.envs.batched import GROUP
 from forsim.features import featurize, to_world
 from forsim.models.planner import Planner
 from forsim.scene import Scene
@@ -36,7 +36,7 @@ def scene_of(td: TensorDictBase) -> Scene:
 
 
 class TrafficPolicy(nn.Module):
-    """Planner-driven CBV policy for ``TrafficEnv`` (see the module docstring)."""
+    """Planner-driven CBV policy for ``BatchedTrafficEnv`` (see the module docstring)."""
 
     def __init__(self, planner: Planner, cfg_model, mode: str = "greedy") -> None:
         super().__init__()
@@ -46,8 +46,8 @@ class TrafficPolicy(nn.Module):
 
     @torch.no_grad()
     def plan(self, td: TensorDictBase) -> TensorDict:
-        """Every slot's candidates and scores (``[*E, n]`` TensorDict, zeros for empty slots); ``td`` is one
-        ``TrafficEnv`` observation, or ``BatchedTrafficEnv``'s with its world dim ``[E]`` in front."""
+        """Every slot's candidates and scores (``[*E, n]`` TensorDict, zeros for empty slots); ``td`` is a
+        ``BatchedTrafficEnv`` observation ``[E]`` (or one world's, ``[]``)."""
         agent_index = td[GROUP, "agent_index"]  # [*E, n]
         mask = td[GROUP, "mask"] & (agent_index >= 0)
         scene = scene_of(td)

@@ -3,7 +3,7 @@
 The dense reward is RIFT's ``DenseRewardModel`` (docs/reference.md) evaluated per frame of a rollout;
 the sparse one is its infraction penalty (:class:`DenseRewardModel`, :class:`SparseRewardModel`: a reward
 config's ``_target_`` picks one). Both serve the virtual rollouts (forward simulation) and
-the executed real transitions (``TrafficEnv``'s per-slot reward), so there is one implementation.
+the executed real transitions (``BatchedTrafficEnv``'s per-slot reward), so there is one implementation.
 
 Lateral offset d and heading offset theta: in the forward simulation, as RIFT computes them
 (``reward.lane_terms: reference``, the default), each candidate's own planned points against its own reference
@@ -198,7 +198,7 @@ def transition_reward(model: RewardModel, scene, states: torch.Tensor, collision
     """Per-frame reward ``[..., K]`` of agents moving through ``states [..., K + 1, >=4]`` (frame 0 =
     before the first move; x, y, yaw, speed first as in ``AgentFeature``) with per-frame flags
     ``collision, offroad [..., K]``, lane terms from ``scene``'s closest lanes. Used for the executed
-    real transition of each CBV in ``TrafficEnv``. (``scene.lane_terms`` is the forward simulation's
+    real transition of each CBV in ``BatchedTrafficEnv``. (``scene.lane_terms`` is the forward simulation's
     too; here the heading offset is wrapped by atan2, as it always has been in the real world.)"""
     speed, acc, yaw_acc = kinematics_from_states(states, dt)
     d, theta, v_max, _ = scene.lane_terms(states[..., 1:, :2], states[..., 1:, AF.YAW], theta_wrap="atan2")

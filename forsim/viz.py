@@ -499,16 +499,17 @@ def save_episode_gif(cfg, planner, path: str | Path, seed: int, duration: float 
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
     from PIL import Image, ImageDraw
+    from torchrl.envs.utils import step_mdp
 
-    from forsim.envs.highway import make_env
+    from forsim.envs.batched import make_batched_env
     from forsim.policy import TrafficPolicy
 
     duration = float(cfg.budget.eval.duration if duration is None else duration)
-    env = make_env(cfg, duration=duration)
+    env = make_batched_env(cfg, batch=1, world="highway_env", duration=duration)  # highway-env's World renders
     policy = TrafficPolicy(planner.eval(), cfg.model, mode="greedy")
-    env.set_seed(int(seed))
-    td = env.reset()
-    world = getattr(env.world, "current", env.world)  # under env=mix: the scenario's own World
+    td = env.start([0], [int(seed)])
+    world = env.world.worlds[0]
+    world = getattr(world, "current", world)  # under env=mix: the scenario's own World
     hw = world.env
     view = GIF_VIEWS.get(world.scenario, GIF_VIEWS["highway"])
     size, scaling = size or view[0], scaling or view[1]
@@ -525,7 +526,7 @@ def save_episode_gif(cfg, planner, path: str | Path, seed: int, duration: float 
 
     def render() -> None:
         if count[0] % every == 0:
-            cbvs = {int(v) for v in env.selector.slots if v >= 0}
+            cbvs = {int(v) for v in env.selector.slots[0].tolist() if v >= 0}
             for v in hw.road.vehicles:
                 vid = getattr(v, "forsim_id", None)
                 v.color = AV_RGB if vid == 0 else CBV_RGB if vid in cbvs else None
@@ -545,11 +546,10 @@ def save_episode_gif(cfg, planner, path: str | Path, seed: int, duration: float 
     with torch.no_grad():
         render()
         while True:
-            td = policy(td)
-            td, next_td = env.step_and_maybe_reset(td)
-            if bool(td["next", "done"].any()):
+            td = env.step(policy(td))
+            if bool(td["next", "done"].any()):  # the episode's end: no reset, which would draw the next one
                 break
-            td = next_td
+            td = step_mdp(td)
     hw.close()
     images = frames
     ms = int(round(1000 * float(cfg.env.dt) * every))

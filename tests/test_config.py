@@ -218,7 +218,7 @@ def test_every_algo_declares_its_recipe():
 
 
 def test_components_built_directly_refuse_bad_arguments_naming_the_key():
-    from forsim.envs.highway import TrafficEnv
+    from forsim.envs.batched import BatchedTrafficEnv
     from forsim.models.planner import Planner
 
     with pytest.raises(ConfigError, match=r"model\.d_model=-3 must be a whole number"):
@@ -227,9 +227,9 @@ def test_components_built_directly_refuse_bad_arguments_naming_the_key():
         Planner(d_model=30, n_heads=4)
     env = make().env
     with pytest.raises(ConfigError, match=r"env\.n_cbv=0 must be a whole number"):
-        TrafficEnv(scene=env.scene, highway=env.highway, reward=None, n_cbv=0)
+        BatchedTrafficEnv(scene=env.scene, highway=env.highway, reward=None, n_cbv=0)
     with pytest.raises(ConfigError, match=r"env\.scene\.max_agents is missing"):
-        TrafficEnv(scene={"history": 10}, reward=None)
+        BatchedTrafficEnv(scene={"history": 10}, reward=None)
 
 
 @pytest.mark.slow

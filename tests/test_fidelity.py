@@ -241,8 +241,7 @@ def test_the_bench_prints_both_stages_and_writes_its_files(tmp_path, cache_dir):
 def test_the_real_q_of_the_executed_candidate_is_what_the_real_world_then_did():
     """Stage B's copy that executes the greedy candidate and re-plans greedily replays the original world: its
     real Q^pi equals the realised return of the original's own future, scored the same way."""
-    from forsim.envs.batched import make_batched_env
-    from forsim.envs.highway import GROUP
+    from forsim.envs.batched import GROUP, make_batched_env
     from forsim.fidelity.real import candidate_lane_offsets, counterfactuals, realised_returns
     from forsim.models.planner import Planner
     from forsim.policy import TrafficPolicy, scene_of

@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from forsim.config import ConfigError, validate
-from forsim.envs.highway import GROUP, make_env
+from forsim.envs.batched import GROUP, make_batched_env
 from forsim.frea.feasibility import (
     FeasibilityModel,
     expectile_loss,
@@ -228,19 +228,19 @@ def test_av_observation_and_constraint_of_a_known_scene():
 
 def test_direct_control_env_applies_the_cbvs_acceleration(cache_dir, one_thread):
     cfg = frea_cfg(cache_dir)
-    env = make_env(cfg)
+    env = make_batched_env(cfg, batch=1, world="highway_env")
     check_env_specs(env)
-    assert env.action_spec[GROUP, "action"].shape == (cfg.env.n_cbv, 2)
+    assert env.action_spec[GROUP, "action"].shape == (1, cfg.env.n_cbv, 2)
+    world = env.world.worlds[0]
     speeds = {}
     for acc in (3.0, -3.0):
-        env.set_seed(0)
-        td = env.reset()
-        vid = int(td[GROUP, "vehicle_id"][0])
+        td = env.start([0], [0])
+        vid = int(td[GROUP, "vehicle_id"][0, 0])
         assert vid >= 0
-        td[GROUP, "action"] = torch.tensor([[acc, 0.0]] * cfg.env.n_cbv) * 10  # clipped to the limits
-        v0 = env.world.vehicle(vid).speed
+        td[GROUP, "action"] = torch.tensor([[[acc, 0.0]] * cfg.env.n_cbv]) * 10  # clipped to the limits
+        v0 = world.vehicle(vid).speed
         env.step(td)
-        speeds[acc] = env.world.vehicle(vid).speed - v0
+        speeds[acc] = world.vehicle(vid).speed - v0
     # 0.5 s at +-3 m/s^2 (highway-env clips speeds to its own bounds, so at most 1.5 m/s each way).
     assert speeds[3.0] > 1.0 and speeds[-3.0] < -1.0
 

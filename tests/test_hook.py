@@ -6,7 +6,7 @@ import pytest
 import torch
 from torchrl.collectors import Collector
 
-from forsim.envs.highway import make_env
+from forsim.envs.batched import make_batched_env
 from forsim.policy import TrafficPolicy, scene_of
 from forsim.rollout.hook import ForwardSimulationHook
 
@@ -17,16 +17,16 @@ from .conftest import compose_cfg
 def test_hook_as_collector_postproc_matches_rows(cache_dir, tiny_pretrained):
     cfg = compose_cfg("budget=tiny", f"cache_dir={cache_dir}", "others=constant_action")
     hook = ForwardSimulationHook.from_cfg(cfg, tiny_pretrained.planner, tiny_pretrained.predictor)
-    env = make_env(cfg)
+    env = make_batched_env(cfg, batch=2)
     env.set_seed(7)
     policy = TrafficPolicy(tiny_pretrained.planner, cfg.model)
-    collector = Collector(env, policy, frames_per_batch=4, total_frames=4, postproc=hook,
+    collector = Collector(env, policy, frames_per_batch=8, total_frames=8, postproc=hook,
                           auto_register_policy_transforms=False)
     batch = next(iter(collector))
     collector.shutdown()
     agents = batch["agents"]
     G = agents["cand_valid"].shape[-1]
-    assert agents["returns"].shape == agents["group_advantage"].shape == (4, env.n_cbv, G)
+    assert agents["returns"].shape == agents["group_advantage"].shape == (2, 4, env.n_cbv, G)
     mask = agents["mask"]
     assert mask.any()
     assert torch.all(agents["returns"][~mask] == 0)
@@ -35,8 +35,8 @@ def test_hook_as_collector_postproc_matches_rows(cache_dir, tiny_pretrained):
     valid = agents["cand_valid"][mask]
     assert torch.allclose((adv * valid).sum(-1), torch.zeros(len(adv)), atol=1e-4)
     # The flat-rows entry gives the same numbers for the same pairs.
-    step, slot = mask.nonzero(as_tuple=True)
-    rows = agents[step, slot].select("agent_index", "candidates").clone()
-    rows["valid"] = agents["cand_valid"][step, slot]
-    rows = hook.rows(rows, scene_of(batch)[step])
-    assert torch.allclose(rows["returns"], agents["returns"][step, slot], atol=1e-5)
+    world, step, slot = mask.nonzero(as_tuple=True)
+    rows = agents[world, step, slot].select("agent_index", "candidates").clone()
+    rows["valid"] = agents["cand_valid"][world, step, slot]
+    rows = hook.rows(rows, scene_of(batch)[world, step])
+    assert torch.allclose(rows["returns"], agents["returns"][world, step, slot], atol=1e-5)

@@ -209,35 +209,41 @@ def _paths():
 
 
 def test_paths_that_cross_conflict_and_the_closest_approach_is_taken_along_them():
-    paths = _paths()
+    paths, av_path = torch.as_tensor(_paths()), torch.as_tensor(AV_PATH)
     # The crossing road is reached by both paths (fast: 1 m behind the AV as it passes); the parallel
     # road never comes within 3 m; the follower's path runs over the AV's; the vehicle 20 m back does not
     # reach the crossing within the horizon.
-    assert path_conflict(AV_PATH, paths).tolist() == [True, False, True, True, False]
-    score = path_criticality(AV_PATH, paths, STEP)
+    assert path_conflict(av_path, paths).tolist() == [True, False, True, True, False]
+    score = path_criticality(av_path, paths, STEP)
     # The crossing vehicle meets the AV at the crossing at 4.5 s: d_ca = 0, t_ca = 4.5 s.
-    assert score[0] == pytest.approx(np.exp(-4.5 / 2.0))
+    assert float(score[0]) == pytest.approx(np.exp(-4.5 / 2.0))
     # The fast one: |p(k) - p_av(k)| = |(28 - 3k, 18 - 2k)| is smallest at k = 9 (1, 0): 1 m, at 4.5 s.
-    assert score[2] == pytest.approx(np.exp(-1.0 / 10.0 - 4.5 / 2.0))
-    assert score[1] == pytest.approx(np.exp(-32.0 / 10.0))  # a constant 32 m apart: t_ca = 0
+    assert float(score[2]) == pytest.approx(np.exp(-1.0 / 10.0 - 4.5 / 2.0))
+    assert float(score[1]) == pytest.approx(np.exp(-32.0 / 10.0))  # a constant 32 m apart: t_ca = 0
 
 
 def test_a_vehicle_on_a_crossing_route_becomes_a_cbv_at_a_junction_only_with_paths():
-    paths = _paths()
-    xy, vel = paths[:, 0], np.array([[-4.0, 0.0], [0.0, 4.0], [-6.0, 0.0], [0.0, 4.0], [-4.0, 0.0]])
-    ids, available = np.array([11, 12, 13, 14, 15]), np.ones(5, bool)
-    av_xy, av_vel, north = AV_PATH[0], np.array([0.0, 4.0]), np.pi / 2
-    lane_rule = CBVSelector(n_cbv=2, radius=60.0, release_radius=80.0)
+    """One world: the AV in slot 0 heading north, the five vehicles of ``_paths`` in slots 1 .. 5."""
+    paths = torch.as_tensor(np.concatenate([AV_PATH[None], _paths()]))[None]  # [1, 6, K, 2]
+    xy = paths[:, :, 0]
+    vel = torch.tensor([[[0.0, 4.0], [-4.0, 0.0], [0.0, 4.0], [-6.0, 0.0], [0.0, 4.0], [-4.0, 0.0]]],
+                       dtype=torch.float64)
+    available = torch.tensor([[False, True, True, True, True, True]])
+    north = torch.tensor([np.pi / 2], dtype=torch.float64)
+    lane_rule = CBVSelector(1, n_cbv=2, radius=60.0, release_radius=80.0)
     # By lane relation alone nobody qualifies: the crossing vehicles are 18 m and more to the AV's right,
     # the parallel one 32 m to its left, the follower is behind it.
-    assert lane_rule.fill(av_xy, north, av_vel, ids, xy, vel, available).tolist() == [-1, -1]
-    junction = CBVSelector(n_cbv=2, radius=60.0, release_radius=80.0)
-    slots = junction.fill(av_xy, north, av_vel, ids, xy, vel, available, paths=paths, av_path=AV_PATH, path_step=STEP)
-    assert slots.tolist() == [11, 13]  # both conflicting ones: the one meeting the AV, then the one 1 m behind it
+    assert lane_rule.fill(xy, vel, north, available).tolist() == [[-1, -1]]
+    junction = CBVSelector(1, n_cbv=2, radius=60.0, release_radius=80.0)
+    slots = junction.fill(xy, vel, north, available, paths=paths, path_step=STEP)
+    assert slots.tolist() == [[1, 3]]  # both conflicting ones: the one meeting the AV, then the one 1 m behind it
+    # Only in the worlds whose scenario picks CBVs along the routes (env=mix: the junctions).
+    highway_world = CBVSelector(1, n_cbv=2, radius=60.0, release_radius=80.0)
+    assert highway_world.fill(xy, vel, north, available, paths=paths, path_step=STEP,
+                              routes=torch.tensor([False])).tolist() == [[-1, -1]]
     # Beyond the radius a conflict does not count: the fast vehicle is 33 m away, the crossing one 25.5 m.
-    near = CBVSelector(n_cbv=2, radius=30.0, release_radius=80.0)
-    assert near.fill(av_xy, north, av_vel, ids, xy, vel, available, paths=paths, av_path=AV_PATH,
-                     path_step=STEP).tolist() == [11, -1]
+    near = CBVSelector(1, n_cbv=2, radius=30.0, release_radius=80.0)
+    assert near.fill(xy, vel, north, available, paths=paths, path_step=STEP).tolist() == [[1, -1]]
 
 
 @pytest.mark.slow
@@ -246,22 +252,22 @@ def test_junction_env_specs_and_cbvs_from_other_approaches(name):
     from torchrl.envs.utils import check_env_specs
 
     from forsim.config import compose
-    from forsim.envs.highway import make_env
+    from forsim.envs.batched import make_batched_env
 
-    env = make_env(compose([f"env={name}", "model.horizon=20"]))
+    env = make_batched_env(compose([f"env={name}", "model.horizon=20"]), batch=1, world="highway_env")
     check_env_specs(env, seed=0, break_when_any_done="both")
+    world = env.world.worlds[0]
     # Over a few episodes some CBV comes from another road edge than the AV's (a conflict, not a lane
     # neighbour).
     other_edge = 0
     for seed in range(3):
-        env.set_seed(seed)
-        td = env.reset()
+        td = env.start([0], [seed])
         while not td["done"].item() and other_edge == 0:
             td = env.rand_step(td)["next"]
-            av_edge = env.world.av.lane_index[:2]
-            for vid in env.selector.slots:
-                if vid >= 0 and env.world.vehicle(int(vid)).lane_index[:2] != av_edge:
-                    lane = env.world.vehicle(int(vid)).lane_index
+            av_edge = world.av.lane_index[:2]
+            for vid in env.selector.slots[0].tolist():
+                if vid >= 0 and world.vehicle(int(vid)).lane_index[:2] != av_edge:
+                    lane = world.vehicle(int(vid)).lane_index
                     other_edge += lane[0] != av_edge[0] and lane[1] != av_edge[1]
     assert other_edge > 0
 

@@ -124,30 +124,6 @@ def test_route_paths_are_world_route_paths(seed: int, frames: int):
     np.testing.assert_allclose(got.numpy(), expected, atol=1e-6)
 
 
-def test_batched_cbv_selection_along_routes_is_cbv_selectors():
-    """The batched selection with route paths (conflicts, closest approach along the paths) picks CBVSelector's
-    vehicles world by world on 8 roundabout states."""
-    from forsim.envs.batched import BatchedCBVSelector
-    from forsim.envs.cbv import CBVSelector
-
-    for seed in range(8):
-        world, tw = stepped_pair(seed, 10 * seed)
-        ids = world.ids()
-        t = tw.traffic
-        xy = t.xy
-        vel = t.speed[..., None] * torch.stack((torch.cos(t.yaw), torch.sin(t.yaw)), -1)
-        available = t.alive & ~t.crashed & tw.on_road()
-        available[:, 0] = False
-        paths = tw.route_paths(5.0, 0.5, 2.0)
-        batched = BatchedCBVSelector(1, 2, 60.0, 80.0)
-        slots = batched.fill(xy, vel, tw.av_lane_heading(), available, torch.zeros(1, 2, dtype=torch.bool), paths)
-        one = CBVSelector(2, 60.0, 80.0)
-        a = available[0, ids].numpy()
-        one.fill(xy[0, 0].numpy(), float(tw.av_lane_heading()[0]), vel[0, 0].numpy(), ids, xy[0, ids].numpy(),
-                 vel[0, ids].numpy(), a, paths=paths[0, ids].numpy(), av_path=paths[0, 0].numpy(), path_step=0.5)
-        assert slots[0].tolist() == one.slots.tolist(), seed
-
-
 def test_every_drawn_roundabout_road_fits_the_worlds_tables():
     """demos=human draws each roundabout's ring radius (16, 24 or 28 m) and lanes (1 or 2): a smaller ring has longer
     lanes to table (72 points at 16 m and one lane, 55 at 28 m and two), so the world sizes its tables by every

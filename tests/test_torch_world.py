@@ -220,7 +220,7 @@ def test_uncovered_scenarios_are_refused_naming_the_fix():
 
 def test_sine_lane_geometry_is_highway_envs():
     """The merge ramp's ``SineLane`` as tensors: local coordinates, positions and headings equal highway-env's on
-    random points around it; the arc-length table is ``World``'s lane map table."""
+    random points around it; its arc length is the sum of its centre line's 0.5 m chords."""
     world = World(compose_cfg("env=merge", "world=highway_env").env, seed=0)
     network = world.road.network
     keys = network_keys(network)
@@ -240,8 +240,9 @@ def test_sine_lane_geometry_is_highway_envs():
                                np.array([lane.position(float(x), 0.7) for x in u[0]]), atol=1e-9)
     np.testing.assert_allclose(road.heading_at(lanes, u)[0].numpy(),
                                np.array([lane.heading_at(float(x)) for x in u[0]]), atol=1e-12)
-    table = world._map
-    assert road.arc_length[0, j].item() == pytest.approx(table.length[j], abs=1e-9)
+    grid = np.linspace(0.0, lane.length, int(np.ceil(lane.length / 0.5)) + 1)
+    centre = np.array([lane.position(float(x), 0.0) for x in grid])
+    assert road.arc_length[0, j].item() == pytest.approx(np.hypot(*np.diff(centre, axis=0).T).sum(), abs=1e-9)
     assert bool(road.forbidden[0, j]) and not bool(road.forbidden[0, keys.index(("a", "b", 0))])
     assert road.obstacle_xy[0].tolist() == [list(o.position) for o in world.road.objects]
 
@@ -350,25 +351,25 @@ def _batched_env(overrides: tuple[str, ...], batch: int, **kwargs):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("env", ["highway", "roundabout", "intersection", "mix"])
-def test_batched_env_passes_torchrl_checks_and_is_traffic_env_world_by_world(env: str):
-    """BatchedTrafficEnv on seed s, world 0, gives TrafficEnv's observations, CBV slots, rewards and dones on s (on
-    the roundabout: CBVs chosen by conflicts along the routes)."""
+def test_batched_env_passes_torchrl_checks_and_two_worlds_agree(env: str):
+    """The env on torch worlds, world 0 on seed s, gives the observations, CBV slots, rewards and dones of the env on
+    one highway-env world on s (on the junctions: CBVs chosen by conflicts along the routes)."""
     from torchrl.envs.utils import check_env_specs, step_mdp
 
-    from forsim.envs.highway import constant_velocity_action, make_env
+    from forsim.envs.batched import constant_velocity_action, make_batched_env
 
     cfg = compose_cfg(f"env={env}", "world=highway_env")
     horizon = int(cfg.model.horizon)
     batched = _batched_env((f"env={env}",), 2, seed=7)
     check_env_specs(batched)
     batched.set_seed(7)  # the check played episodes: start again from seed 7
-    single = make_env(cfg, seed=7)
+    single = make_batched_env(cfg, batch=1, seed=7)
     td, btd = single.reset(), batched.reset()
     for _ in range(12):
         td[("agents", "action")] = constant_velocity_action(td, horizon)
-        btd[("agents", "action")] = torch.stack([constant_velocity_action(btd[e], horizon) for e in range(2)])
+        btd[("agents", "action")] = constant_velocity_action(btd, horizon)
         td, btd = single.step(td), batched.step(btd)
-        a, b = td["next"], btd["next"][0]
+        a, b = td["next"][0], btd["next"][0]
         assert torch.allclose(a["scene", "agents"], b["scene", "agents"], atol=1e-4)
         for key in (("agents", "vehicle_id"), ("agents", "mask"), ("agents", "done"), ("agents", "collision"), "done"):
             assert torch.equal(a[key], b[key]), key
@@ -406,37 +407,6 @@ def test_world_torch_with_a_scenario_it_does_not_model_is_a_config_error():
     with pytest.raises(ConfigError, match="world.batch"):
         validate(compose_cfg("world=torch", "world.batch=0"))
     validate(compose_cfg("world=torch"))
-
-
-def test_batched_cbv_selection_is_cbv_selectors_world_by_world():
-    """BatchedCBVSelector's release and fill give CBVSelector's slots on 200 random worlds (straight roads)."""
-    from forsim.envs.batched import BatchedCBVSelector
-    from forsim.envs.cbv import FREE, CBVSelector
-
-    rng = np.random.default_rng(3)
-    E, N, n = 200, 12, 2
-    lanes_y = rng.choice([0.0, 4.0, 8.0, 12.0], (E, N)) + rng.normal(0, 0.5, (E, N))
-    xy = np.stack([rng.uniform(-80, 80, (E, N)), lanes_y], -1)
-    vel = np.stack([rng.uniform(15, 30, (E, N)), rng.normal(0, 0.5, (E, N))], -1)
-    available = rng.random((E, N)) < 0.9
-    available[:, 0] = False
-    crashed, offroad = rng.random((E, N)) < 0.1, rng.random((E, N)) < 0.05
-    held = np.where(rng.random((E, n)) < 0.5, rng.integers(1, N, (E, n)), FREE)
-    held[:, 1] = np.where(held[:, 1] == held[:, 0], FREE, held[:, 1])
-    batched = BatchedCBVSelector(E, n, 60.0, 80.0)
-    batched.slots = torch.tensor(held)  # a copy: release writes into it
-    t = {k: torch.as_tensor(v) for k, v in (("xy", xy), ("vel", vel))}
-    freed = batched.release(t["xy"], torch.ones(E, N, dtype=torch.bool), torch.as_tensor(crashed),
-                            torch.as_tensor(offroad))
-    slots = batched.fill(t["xy"], t["vel"], torch.zeros(E, dtype=torch.float64), torch.as_tensor(available), freed)
-    for e in range(E):
-        one = CBVSelector(n, 60.0, 80.0)
-        one.slots = held[e].copy()
-        ids = np.arange(N)
-        f = one.release(xy[e, 0], ids, xy[e], crashed[e], offroad[e])
-        one.fill(xy[e, 0], 0.0, vel[e, 0], ids, xy[e], vel[e], available[e], skip=f)
-        assert freed[e].tolist() == f.tolist()
-        assert slots[e].tolist() == one.slots.tolist(), e
 
 
 @pytest.mark.slow

@@ -1,6 +1,6 @@
 """One batched path for the real domain (issue 27, item 2): ``BatchedTrafficEnv`` on E highway-env worlds
-(``forsim.envs.worlds.HighwayEnvWorlds``) is ``TrafficEnv`` world by world, and agrees with itself on the batched
-torch world."""
+(``forsim.envs.worlds.HighwayEnvWorlds``) plays each world as that world alone, copies, evaluates and checkpoints
+as on the batched torch world."""
 
 from __future__ import annotations
 
@@ -12,22 +12,22 @@ from tests.conftest import compose_cfg
 
 
 def _envs(env: str, batch: int, seed: int):
+    """The env on ``batch`` highway-env worlds from ``seed``, and ``batch`` envs of one world from ``seed + e``."""
     from forsim.envs.batched import make_batched_env
-    from forsim.envs.highway import make_env
 
     cfg = compose_cfg(f"env={env}", "world=highway_env")
     batched = make_batched_env(cfg, batch=batch, seed=seed)
     assert isinstance(batched.world, HighwayEnvWorlds)
-    return cfg, batched, [make_env(cfg, seed=seed + e) for e in range(batch)]
+    return cfg, batched, [make_batched_env(cfg, batch=1, seed=seed + e) for e in range(batch)]
 
 
 @pytest.mark.parametrize("env", [pytest.param("highway", marks=pytest.mark.slow), "intersection"])
-def test_batched_env_on_highway_env_worlds_is_traffic_env_world_by_world(env: str):
-    """World e of the batched env on highway-env worlds, from seed s + e, gives TrafficEnv's observations, CBV slots,
-    rewards and dones on s + e, decision step by decision step (the episodes that end start the next seeds)."""
+def test_worlds_side_by_side_play_as_each_world_alone(env: str):
+    """World e of the env on 2 highway-env worlds, from seed s + e, gives the observations, CBV slots, rewards and
+    dones of an env of that world alone on s + e, decision step by decision step (10 of them, within the episodes)."""
     from torchrl.envs.utils import step_mdp
 
-    from forsim.envs.highway import constant_velocity_action
+    from forsim.envs.batched import constant_velocity_action
 
     cfg, batched, singles = _envs(env, 2, seed=7)
     horizon = int(cfg.model.horizon)
@@ -35,10 +35,10 @@ def test_batched_env_on_highway_env_worlds_is_traffic_env_world_by_world(env: st
     for _ in range(10):
         for td in tds:
             td[("agents", "action")] = constant_velocity_action(td, horizon)
-        btd[("agents", "action")] = torch.stack([constant_velocity_action(btd[e], horizon) for e in range(2)])
+        btd[("agents", "action")] = constant_velocity_action(btd, horizon)
         btd, tds = batched.step(btd), [s.step(td) for s, td in zip(singles, tds, strict=True)]
         for e, td in enumerate(tds):
-            a, b = td["next"], btd["next"][e]
+            a, b = td["next"][0], btd["next"][e]
             assert torch.allclose(a["scene", "agents"], b["scene", "agents"], atol=1e-4), e
             for key in (("agents", "vehicle_id"), ("agents", "mask"), ("agents", "done"), ("agents", "collision"),
                         "done"):
@@ -92,13 +92,13 @@ def test_highway_env_worlds_running_episodes_survive_a_checkpoint(tmp_path):
     new env on highway-env's worlds, they step on as the original's do, CBV slots, rewards and observations."""
     from torchrl.envs.utils import step_mdp
 
-    from forsim.envs.highway import constant_velocity_action
+    from forsim.envs.batched import constant_velocity_action
 
     cfg, env, _ = _envs("intersection", 2, seed=3)
     horizon = int(cfg.model.horizon)
 
     def act(td):
-        td[("agents", "action")] = torch.stack([constant_velocity_action(td[e], horizon) for e in range(2)])
+        td[("agents", "action")] = constant_velocity_action(td, horizon)
         return td
 
     td = env.reset()

@@ -1,10 +1,11 @@
-"""``python -m forsim.bench env``: the TorchRL ``TrafficEnv`` against raw highway-env, side by side.
+"""``python -m forsim.bench env``: the TorchRL env on one highway-env world against raw highway-env, side by side.
 
 Three copies of the same scenario (config, episode seed, vehicles) are stepped interleaved, block by
 block, so that machine noise hits all of them alike:
 
-- ``env``: ``TrafficEnv.step`` with every CBV given its constant-velocity plan (the PID tracks it,
-  highway-env integrates), the Scene export and the reward included;
+- ``env``: ``BatchedTrafficEnv.step`` on one highway-env world (``world=highway_env``, ``E = 1``) with every CBV
+  given its constant-velocity plan (the PID tracks it, highway-env integrates), the Scene export and the reward
+  included;
 - ``raw``: highway-env's own ``env.step`` (its frames, the pandas ``Kinematics`` observation, reward);
 - ``frames``: only highway-env's frames (``road.act`` + ``road.step``), no observation at all, the floor.
 
@@ -34,14 +35,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> None:
     from torchrl.envs.utils import step_mdp
 
-    from forsim.envs.highway import constant_velocity_action, make_env
+    from forsim.envs.batched import constant_velocity_action, make_batched_env
     from forsim.envs.mix import make_world
 
     set_threads(args.threads)
     cfg = compose([f"env={args.scenario}"])
     horizon = int(cfg.model.horizon)
-    env = make_env(cfg)
+    env = make_batched_env(cfg, batch=1, world="highway_env")
     raw, frames = make_world(cfg.env), make_world(cfg.env)
+    scene_time = [0.0]  # [s] in the Scene export
+    export = env.world.scene
+
+    def timed_scene(*a, **k):
+        t0 = time.perf_counter()
+        out = export(*a, **k)
+        scene_time[0] += time.perf_counter() - t0
+        return out
+
+    env.world.scene = timed_scene
     times = {"env": 0.0, "raw": 0.0, "frames": 0.0}
     counts = dict.fromkeys(times, 0)
     episode = 0
@@ -50,14 +61,13 @@ def run(args: argparse.Namespace) -> None:
         nonlocal episode
         seed = args.seed + episode
         episode += 1
-        env.set_seed(seed)
-        td = env.reset()
+        td = env.start([0], [seed])
         raw.reset(seed)
         frames.reset(seed)
         return td
 
     td = reset()
-    env.scene_time = 0.0
+    scene_time[0] = 0.0
     while min(counts.values()) < args.steps:
         for name in ("env", "raw", "frames"):
             for _ in range(args.block):
@@ -77,9 +87,9 @@ def run(args: argparse.Namespace) -> None:
     ms = {k: 1000 * times[k] / counts[k] for k in times}
     print(f"scenario {args.scenario}: {len(raw.vehicles)} vehicles, {counts['env']} decision steps per copy "
           f"({env.frames} frames of {env.dt} s each), {args.threads} thread(s)")
-    for name, label in (("raw", "raw highway-env env.step"), ("env", "TorchRL TrafficEnv.step"),
+    for name, label in (("raw", "raw highway-env env.step"), ("env", "TorchRL env.step (E=1)"),
                         ("frames", "highway-env frames only")):
         print(f"  {label:<28} {ms[name]:8.2f} ms/step  {1000 / ms[name]:8.1f} steps/s")
-    print(f"  Scene export share of an env step: {100 * env.scene_time / times['env']:.1f} %")
+    print(f"  Scene export share of an env step: {100 * scene_time[0] / times['env']:.1f} %")
     print(f"  env / frames only: {ms['env'] / ms['frames']:.3f}")
     print(f"env / raw: {ms['env'] / ms['raw']:.3f}")

@@ -5,9 +5,9 @@
    of ``E`` worlds for each ``--sizes`` E (``E / time per decision step``). highway-env and each E are timed in
    alternating blocks so that machine noise hits them alike. The peak resident memory after the largest E.
 2. Closed loop: the ``model`` planner (``small`` by default; untrained weights cost what trained ones do) drives
-   the CBVs through the PID, greedy, with the Scene export and the reward: ``TrafficEnv`` against
-   ``BatchedTrafficEnv`` with ``--closed-loop`` worlds, in episodes per second (an episode is ``duration /
-   decision_period`` decision steps).
+   the CBVs through the PID, greedy, with the Scene export and the reward: ``BatchedTrafficEnv`` on one highway-env
+   world (``world=highway_env``, the reference) against ``BatchedTrafficEnv`` on ``--closed-loop`` torch worlds, in
+   episodes per second (an episode is ``duration / decision_period`` decision steps).
 
 Printed last: the ratio torch / highway-env of decision steps per second at each E, and of closed-loop episodes
 per second.
@@ -114,20 +114,19 @@ def run(args: argparse.Namespace) -> None:
 
 
 def _closed_loop(cfg, args) -> tuple[float, float]:
-    """Closed-loop episodes/s of ``TrafficEnv`` and of ``BatchedTrafficEnv`` (printed); returns both."""
+    """Closed-loop episodes/s of the env on one highway-env world and on the torch worlds (printed); returns both."""
     import torch
     from torchrl.envs.utils import step_mdp
 
     from forsim.device import HostSyncs
     from forsim.envs.batched import make_batched_env
-    from forsim.envs.highway import make_env
     from forsim.models.planner import Planner
     from forsim.policy import TrafficPolicy
 
     torch.manual_seed(args.seed)
     policy = TrafficPolicy(Planner.from_cfg(cfg.model).to(args.device).eval(), cfg.model, mode="greedy")
     steps_per_episode = float(cfg.env.duration) / float(cfg.env.decision_period)
-    single = make_env(cfg, seed=args.seed)
+    single = make_batched_env(cfg, batch=1, world="highway_env", seed=args.seed)
     overrides = [f"model={args.model}", f"env={args.env}", "world=torch", f"device={args.device}"]
     batched = make_batched_env(compose(overrides), batch=args.closed_loop, seed=args.seed)
     rates = []

@@ -1,24 +1,56 @@
-"""``E`` traffic worlds as one TorchRL environment (``world=torch``): ``BatchedTrafficEnv``, batch ``[E]``.
+"""The real traffic world as a TorchRL multi-agent environment: ``BatchedTrafficEnv``, ``E`` worlds, batch ``[E]``.
 
-The same keys and semantics as :class:`forsim.envs.highway.TrafficEnv` (its module docstring), with a leading
-world dim: ``"scene"`` a Scene with batch ``[E]``, ``("agents", ...)`` ``[E, n]``, the episode's
-``"done" | "terminated" | "truncated"`` ``[E, 1]``. The world is :class:`forsim.envs.torch_world.TorchWorld`
-(highway-env's IDM + MOBIL in batched torch); CBV selection is :class:`BatchedCBVSelector` (the rules of
-:mod:`forsim.envs.cbv` over every world at once; at junctions, along the vehicles' routes); the CBVs track their
-plans with the same batched PID (``cbv_control="policy"``), or take the action ``("agents", "action") [E, n, 2]``
-(acceleration [m/s^2], steering [rad]), clipped to ``control_limits`` and held for the decision step
-(``cbv_control="direct"``, ``TrafficEnv``'s).
+The world is a :class:`forsim.envs.worlds.Worlds`: :class:`forsim.envs.torch_world.TorchWorld` (``world=torch``,
+highway-env's IDM + MOBIL as one batched tensor program) or :class:`forsim.envs.worlds.HighwayEnvWorlds`
+(``world=highway_env``, ``E`` highway-env worlds stepped in turn, the reference). The AV and the background traffic
+drive themselves; up to ``n_cbv`` critical background vehicles per world (CBVs, chosen by
+:class:`forsim.envs.cbv.CBVSelector`; at junctions along the vehicles' routes) are driven by the traffic policy:
+each decision step (``decision_period``, 5 frames at 10 Hz by default) the policy gives every CBV slot a world-frame
+trajectory ``[T, 6]`` (``[x, y, cos, sin, vx, vy]``, point k due (k+1) dt after the decision), which the batched
+PID (``forsim.sim.pid``) tracks at every frame.
 
-Episodes end world by world: a reset with ``"_reset" [E, 1]`` starts new episodes in those worlds only (the
-next seeds of the env's seed counter, in world order), and one with only ``("agents", "_reset")`` set leaves
-every world as it is (freed CBV slots are refilled a step later, as in ``TrafficEnv``). ``reset_worlds``
-starts chosen worlds on chosen seeds (the evaluation's episodes). After a step, ``frame_on_road [E, frames, V]``
-holds every vehicle's ``Vehicle.on_road`` (on its current lane, highway-env's) at each of the step's frames.
+Keys (``n`` = ``n_cbv`` slots, all per-slot entries under the group ``"agents"``, batch ``[E, n]``):
+
+- observation: ``"scene"`` (the exported ``forsim.scene.Scene`` as a nested TensorDict, batch ``[E]``),
+  ``("agents", "mask")`` ``[E, n]`` bool (slot holds a CBV), ``("agents", "agent_index")`` ``[E, n]`` (row of the
+  slot's CBV in the Scene's agents, -1 if empty; the same as where ``scene.cbv_slot == slot``),
+  ``("agents", "vehicle_id")`` ``[E, n]`` (the Scene's ``agent_id``, -1 if empty), and the step's info flags
+  ``("agents", "collision" | "offroad")`` ``[E, n, 1]`` bool and ``("agents", "distance")`` ``[E, n, 1]`` metres
+  travelled during the step by the slot's CBV (all zero after a reset);
+- action: ``("agents", "action")`` ``[E, n, T, 6]`` float32, ignored for empty slots;
+- reward: ``("agents", "reward")`` ``[E, n, 1]``: the reward model (``reward=dense`` or ``sparse``,
+  ``forsim.reward``) on the executed transition, summed over the step's frames; a collision counts at the
+  frame it happens, off-road at every frame spent off the road;
+- done: ``("agents", "done" | "terminated" | "truncated")`` ``[E, n, 1]``: the slot was freed by this step
+  (terminated: collision or off-road; truncated: left the AV's neighbourhood, or the episode ended while
+  it was held); a freed slot is empty in the next observation and refilled on the step after. The episode's
+  ``"done" | "terminated" | "truncated"`` ``[E, 1]``: terminated when the AV crashed; truncated at
+  ``duration`` or when the AV reaches the end of the road.
+
+Who drives the CBVs (``cbv_control``): ``"policy"`` (the default) as above; ``"idm"`` (``algo=idm``, the
+reference row): the slots are chosen, observed and rewarded exactly as above, but no control override is
+applied, so the world's own IDM/MOBIL drivers keep driving the CBVs and the action is ignored. Their rows
+in the Scene still carry the CBV role and slot, so the metrics measure the same vehicles. ``"direct"``
+(``algo=frea``): the action is ``("agents", "action") [E, n, 2]`` float32, each slot's ``(acceleration
+[m/s^2], steering [rad])``, clipped to ``control_limits`` and applied unchanged at every frame of the decision
+step (FREA's CARLA agent sets throttle/steer every 0.1 s tick; here the control is held for the decision period).
+
+Episodes end world by world: a reset with ``"_reset" [E, 1]`` starts new episodes in those worlds only (the next
+seeds of the env's seed counter, in world order). A per-slot done makes TorchRL's collectors call ``reset`` with
+only ``("agents", "_reset")`` set: that leaves every world as it is and returns the current observation (TorchRL
+keeps the data it already has, so the episodes simply go on). ``reset_worlds`` / ``start`` start chosen worlds on
+chosen seeds (the evaluation's episodes). After a step, ``frame_on_road [E, frames, V]`` holds every vehicle's
+``Vehicle.on_road`` (on its current lane, highway-env's) at each of the step's frames.
+
+Seeding: after ``set_seed(s)`` the full resets use highway-env seeds ``s, s + 1, s + 2, ...`` (in world order),
+so the same seed gives the same sequence of episodes and seed ranges (``forsim.demos.episode_seeds``) keep
+training and evaluation scenarios apart.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -26,98 +58,54 @@ from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from forsim.checks import check
-from forsim.envs.cbv import CONFLICT_RADIUS, FREE, MIN_PATH_SPEED
+from forsim.envs.cbv import FREE, MIN_PATH_SPEED, CBVSelector
 from forsim.envs.checks import env_problems, torch_world_problems
-from forsim.envs.highway import GROUP, PATH_STEP, dones, scene_spec
 from forsim.envs.torch_world import TorchWorld
 from forsim.envs.worlds import Worlds
 from forsim.plain import to_plain
 from forsim.reward import RewardModel, transition_reward
-from forsim.scene import Scene
+from forsim.scene import ROLE_AV, ROLE_BACKGROUND, ROLE_CBV, ROLE_PAD, AgentFeature, Scene
 from forsim.sim.pid import PIDController
 
-# Who drives the CBVs on the batched world: the policy's trajectories (PID-tracked), the world's IDM/MOBIL, or a
-# policy's (acceleration, steering) directly (algo=frea): forsim.envs.highway.CBV_CONTROLS, all of them.
-BATCHED_CONTROLS = ("policy", "idm", "direct")
+# The env's multi-agent group: every CBV slot's keys live under ("agents", ...) with batch [n_cbv].
+GROUP = "agents"
+# Who drives the CBVs: the traffic policy's trajectories (PID-tracked), the world's own IDM/MOBIL, or the
+# policy's (acceleration, steering) directly.
+CBV_CONTROLS = ("policy", "idm", "direct")
+PATH_STEP = 0.5  # [s] between the points of the route paths that CBV selection compares at junctions
 
 
-class BatchedCBVSelector:
-    """:class:`forsim.envs.cbv.CBVSelector` over ``E`` worlds at once: ``slots [E, n]`` vehicle slots held, ``FREE``
-    where empty. Eligibility, criticality score (at junctions: the paths' conflicts and closest approach), release
-    and fill order are those of :mod:`forsim.envs.cbv` (its module docstring)."""
-
-    def __init__(self, batch: int, n_cbv: int, radius: float, release_radius: float, lane_width: float = 4.0,
-                 horizon: float = 5.0, dist_scale: float = 10.0, time_scale: float = 2.0, device="cpu"):
-        if release_radius < radius:
-            raise ValueError(f"cbv_release_radius ({release_radius}) must be >= cbv_radius ({radius})")
-        self.n_cbv, self.radius, self.release_radius, self.lane_width = n_cbv, radius, release_radius, lane_width
-        self.horizon, self.dist_scale, self.time_scale = horizon, dist_scale, time_scale
-        self.slots = torch.full((batch, n_cbv), FREE, dtype=torch.int64, device=device)
-
-    def release(self, xy: torch.Tensor, alive: torch.Tensor, crashed: torch.Tensor,
-                offroad: torch.Tensor) -> torch.Tensor:
-        """Free the slots whose CBV left the AV's neighbourhood (``> release_radius``), crashed, went off the road
-        or vanished. ``xy [E, N, 2]`` (slot 0 the AV), the flags ``[E, N]``. Returns ``[E, n]`` bool: freed now."""
-        held = self.slots != FREE
-        slot = self.slots.clamp(min=0)
-        far = (xy.gather(1, slot[..., None].expand(-1, -1, 2)) - xy[:, :1]).norm(dim=-1) > self.release_radius
-        bad = (~alive | crashed | offroad).gather(1, slot) | far
-        freed = held & bad
-        self.slots[freed] = FREE
-        return freed
-
-    def fill(self, xy: torch.Tensor, vel: torch.Tensor, ref_yaw: torch.Tensor, available: torch.Tensor,
-             skip: torch.Tensor, paths: torch.Tensor | None = None, path_step: float = PATH_STEP,
-             routes: torch.Tensor | None = None) -> torch.Tensor:
-        """Give the free slots (but ``skip [E, n]``) to the most critical eligible vehicles not yet held, lowest
-        free slot first. ``xy, vel [E, N, 2]``; ``ref_yaw [E]`` the heading of the AV's lane; ``available [E, N]``
-        (background, not crashed, on the road); at junctions ``paths [E, N, K, 2]`` every vehicle's path along its
-        route (the AV's first), points ``path_step`` [s] apart (``TorchWorld.route_paths``), read in the worlds
-        ``routes [E]`` (default all; ``env=mix``: the junctions). Returns ``slots``."""
-        E, N = available.shape
-        rel, rel_vel = xy - xy[:, :1], vel - vel[:, :1]
-        c, s = torch.cos(ref_yaw)[:, None], torch.sin(ref_yaw)[:, None]
-        lon, lat = rel[..., 0] * c + rel[..., 1] * s, -rel[..., 0] * s + rel[..., 1] * c
-        same = lat.abs() < 0.5 * self.lane_width
-        adjacent = ~same & (lat.abs() < 1.5 * self.lane_width)
-        near = torch.hypot(lon, lat) <= self.radius
-        ok = available & near & ((same & (lon > 0)) | adjacent)
-        along = None if paths is None else (torch.ones_like(ref_yaw, dtype=torch.bool) if routes is None
-                                            else routes)[:, None]  # [E, 1]
-        if paths is not None:  # CBVSelector.fill's junction rule: routes that meet, not from behind in the AV's lane
-            av_path = paths[:, :1]  # [E, 1, K, 2]
-            meet = (paths[:, :, :, None] - av_path[:, :, None]).norm(dim=-1).amin((2, 3)) < CONFLICT_RADIUS
-            ok |= along & available & near & ~(same & (lon <= 0)) & meet
-        held = torch.zeros(E, N + 1, dtype=torch.bool, device=ok.device)
-        held.scatter_(1, torch.where(self.slots >= 0, self.slots, N), True)
-        ok &= ~held[:, :N]
-        vv = (rel_vel * rel_vel).sum(-1)
-        t_ca = (-(rel * rel_vel).sum(-1) / vv.clamp(min=1e-9)).clamp(0.0, self.horizon)
-        d_ca = (rel + rel_vel * t_ca[..., None]).norm(dim=-1)
-        if paths is not None:  # path_criticality: the closest approach along the paths, and its time
-            gap = (paths - av_path).norm(dim=-1)  # [E, N, K]
-            d_path, k = gap.min(-1)
-            d_ca = torch.where(along, d_path.to(d_ca.dtype), d_ca)
-            t_ca = torch.where(along, k.to(t_ca.dtype) * path_step, t_ca)
-        score = torch.where(ok, torch.exp(-d_ca / self.dist_scale - t_ca / self.time_scale), -1.0)
-        ranked = torch.sort(-score.double(), dim=1, stable=True).indices  # most critical first
-        n_ok = ok.sum(1, keepdim=True)
-        free = (self.slots == FREE) & ~skip
-        rank = free.long().cumsum(1) - 1  # the r-th free slot takes the r-th candidate
-        take = free & (rank < n_ok)
-        chosen = ranked.gather(1, rank.clamp(min=0, max=N - 1))
-        self.slots = torch.where(take, chosen, self.slots)
-        return self.slots
+def scene_spec(scene: Scene, n_cbv: int) -> Composite:
+    """Spec of a Scene exported as a TensorDict (shapes and dtypes read from ``scene``)."""
+    td = scene.to_tensordict()
+    n_lanes = scene.lane_valid.shape[-1]
+    bounds = {
+        "role": (ROLE_PAD, max(ROLE_AV, ROLE_CBV, ROLE_BACKGROUND)),
+        "cbv_slot": (-1, n_cbv - 1),
+        "lane_left": (-1, n_lanes - 1),
+        "lane_right": (-1, n_lanes - 1),
+        "lane_successor": (-1, n_lanes - 1),
+        "lane_branches": (-1, n_lanes - 1),
+        "agent_route": (-1, n_lanes - 1),
+    }
+    specs = {}
+    for key, value in td.items():
+        if value.dtype == torch.bool:
+            specs[key] = Binary(shape=value.shape, dtype=torch.bool)
+        elif key in bounds:
+            specs[key] = Bounded(*bounds[key], shape=value.shape, dtype=value.dtype)
+        else:
+            specs[key] = Unbounded(shape=value.shape, dtype=value.dtype)
+    return Composite(specs, shape=())
 
 
-def make_batched_env(cfg, batch: int | None = None, **kwargs) -> BatchedTrafficEnv:
-    """``BatchedTrafficEnv`` from a composed run config: ``cfg.env``'s keys and ``forsim.envs.highway.env_args``,
-    ``batch`` worlds on ``cfg.device``. On ``world=torch`` a ``TorchWorld`` (default ``cfg.world.batch`` worlds, of
-    ``cfg.world.dtype``); on ``world=highway_env`` as many highway-env worlds stepped in turn
-    (``forsim.envs.worlds.HighwayEnvWorlds``, the reference; default one)."""
+def make_batched_env(cfg, batch: int | None = None, world: str | None = None, **kwargs) -> BatchedTrafficEnv:
+    """``BatchedTrafficEnv`` from a composed run config: ``cfg.env``'s keys and :func:`env_args` (``kwargs`` override
+    them), ``batch`` worlds on ``cfg.device``, stepped by ``world`` (default ``cfg.world.name``): on ``"torch"`` a
+    ``TorchWorld`` (default ``cfg.world.batch`` worlds, of ``cfg.world.dtype``); on ``"highway_env"`` as many
+    highway-env worlds stepped in turn (``forsim.envs.worlds.HighwayEnvWorlds``, the reference; default one)."""
     from omegaconf import OmegaConf
 
-    from forsim.envs.highway import env_args
     from forsim.envs.torch_world import DTYPES
 
     keys = OmegaConf.to_container(cfg.env, resolve=True)
@@ -125,7 +113,8 @@ def make_batched_env(cfg, batch: int | None = None, **kwargs) -> BatchedTrafficE
         keys.pop(hydra_key, None)
     keys.update(env_args(cfg, **kwargs))
     device = str(cfg.get("device", "cpu"))
-    if OmegaConf.select(cfg, "world.name") == "highway_env":
+    world = OmegaConf.select(cfg, "world.name") if world is None else world
+    if world == "highway_env":
         from forsim.envs.worlds import HighwayEnvWorlds
 
         E = 1 if batch is None else int(batch)
@@ -136,11 +125,37 @@ def make_batched_env(cfg, batch: int | None = None, **kwargs) -> BatchedTrafficE
                              dtype=DTYPES[cfg.world.dtype])
 
 
+def env_args(cfg: Any, reward: Any = None, **kwargs) -> dict:
+    """The arguments :func:`make_batched_env` adds to ``cfg.env``'s keys."""
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    reward = cfg.get("reward") if reward is None else reward
+    if reward is not None and not isinstance(reward, RewardModel):
+        reward = instantiate(reward)
+    args = {"horizon": int(cfg.model.horizon), "seed": int(cfg.get("seed", 0)), "reward": reward,
+            "cbv_control": OmegaConf.select(cfg, "algo.cbv_control", default="policy")}
+    limits = OmegaConf.select(cfg, "algo.control_limits", default=None)
+    if limits is not None:
+        args["control_limits"] = (float(limits.acceleration), float(limits.steering))
+    args.update(kwargs)
+    return args
+
+
 class BatchedTrafficEnv(EnvBase):
-    """``E`` worlds with PID-tracked or directly driven CBVs (module docstring). Args: those of ``TrafficEnv``
-    (``cfg.env``'s keys, ``horizon``, ``reward``, ``seed``, ``pid``, ``cbv_control``, ``control_limits``) and
-    ``batch`` E, ``device``, ``dtype`` (the world's precision). The scenarios outside
-    ``forsim.envs.coverage.COVERED`` (the intersection) and ``env=mix`` are refused."""
+    """``E`` worlds with PID-tracked or directly driven CBVs; see the module docstring for keys and semantics.
+
+    Args (the keys of ``cfg.env``, plus): ``horizon`` T, trajectory points per action; ``reward``: the
+    ``forsim.reward.RewardModel`` of the per-slot reward; ``seed``: the first seed of the episode-seed counter;
+    ``pid``: a ``PIDController`` (RIFT gains); ``cbv_control``: ``"policy"``, ``"idm"`` or ``"direct"`` (module
+    docstring); ``control_limits``: ``(acceleration [m/s^2], steering [rad])`` bounds of a direct action;
+    ``cbv_routes``: choose CBVs by conflicts along the vehicles' routes too (junctions; ``forsim.envs.cbv``);
+    ``mix``, ``scenarios``: ``env=mix``'s weights and scenario configs (``forsim.envs.mix``: each episode's
+    scenario is drawn by its seed; ``duration`` None then leaves each scenario its own); ``batch`` E; ``device``;
+    ``dtype``: the torch world's precision; ``world``: the :class:`forsim.envs.worlds.Worlds` to step (default a
+    ``TorchWorld`` of ``E`` worlds, which refuses the scenarios it does not model).
+    ``highway``, ``scene`` and ``reward`` have no defaults: :func:`make_batched_env` takes them from the run config.
+    """
 
     def __init__(self, *, scene: Mapping, highway: Mapping | None = None, reward: RewardModel, batch: int = 16,
                  scenario: str = "highway", dt: float = 0.1, decision_period: float = 0.5,
@@ -155,8 +170,8 @@ class BatchedTrafficEnv(EnvBase):
                                 cbv_radius=cbv_radius, cbv_release_radius=cbv_release_radius, scene=scene, mix=mix,
                                 scenarios=scenarios)))
         super().__init__(batch_size=torch.Size([batch]), device=device)
-        if cbv_control not in BATCHED_CONTROLS:
-            raise ValueError(f"cbv_control={cbv_control!r}: one of {BATCHED_CONTROLS}")
+        if cbv_control not in CBV_CONTROLS:
+            raise ValueError(f"cbv_control={cbv_control!r}: one of {CBV_CONTROLS}")
         self.cbv_control, self.name, self.cbv_routes = cbv_control, name or scenario, bool(cbv_routes)
         self.control_limits = torch.tensor([float(x) for x in control_limits], dtype=dtype, device=device)
         env_cfg = {"name": self.name, "scenario": scenario, "dt": dt, "decision_period": decision_period,
@@ -164,14 +179,14 @@ class BatchedTrafficEnv(EnvBase):
                    "cbv_routes": bool(cbv_routes)}
         if mix is not None:  # env=mix: each world plays the scenario its episode's seed draws (forsim.envs.mix)
             env_cfg.update(mix=to_plain(mix), scenarios=to_plain(scenarios))
+        self.env_cfg = {**env_cfg, "n_cbv": int(n_cbv)}  # the real domain's config (a forsim.envs.world.World's)
         self.E, self.n_cbv, self.horizon, self.dt = int(batch), int(n_cbv), int(horizon), float(dt)
         self.reward_model = reward
         if world is not None and world.E != self.E:
             raise ValueError(f"world of {world.E} worlds for batch={self.E}")
         self.world = world or TorchWorld(env_cfg, batch=self.E, device=device, dtype=dtype)
         self.frames = self.world.frames_per_decision
-        self.selector = BatchedCBVSelector(self.E, self.n_cbv, float(cbv_radius), float(cbv_release_radius),
-                                           device=device)
+        self.selector = CBVSelector(self.E, self.n_cbv, float(cbv_radius), float(cbv_release_radius), device=device)
         self.pid = pid or PIDController()
         self._ctrl = self.pid.init_state((self.E, self.n_cbv), dtype=dtype, device=device)
         self._next_seed = int(seed)
@@ -435,3 +450,33 @@ def _expand(spec, batch: int):
         return Bounded(spec.space.low.expand(batch, *spec.shape), spec.space.high.expand(batch, *spec.shape),
                        shape=(batch, *spec.shape), dtype=spec.dtype)
     return type(spec)(shape=(batch, *spec.shape), dtype=spec.dtype)
+
+
+def dones(done_t, done_tr, slot_t, slot_tr) -> TensorDict:
+    """Done entries from terminated/truncated flags: episode ``[E, 1]``, slots ``[E, n, 1]``."""
+    return TensorDict(
+        done=done_t | done_tr, terminated=done_t, truncated=done_tr,
+        agents=TensorDict(done=slot_t | slot_tr, terminated=slot_t, truncated=slot_tr, batch_size=slot_t.shape[:-1]),
+        batch_size=done_t.shape[:-1],
+    )
+
+
+def constant_velocity_action(tensordict: TensorDictBase, horizon: int, dt: float = 0.1) -> torch.Tensor:
+    """A simple CBV plan: each slot's CBV keeps its current speed and heading.
+
+    Args:
+        tensordict: an observation of ``BatchedTrafficEnv`` (``"scene"``, ``("agents", "agent_index")``), batch
+            ``[E]``; horizon: T points, ``dt`` [s] apart.
+    Returns:
+        ``[E, n, T, 6]`` world-frame trajectories (zeros for empty slots).
+    """
+    agents = tensordict.get(("scene", "agents"))[..., -1, :]  # [E, Na, F]
+    index = tensordict.get((GROUP, "agent_index"))  # [E, n]
+    cur = agents.gather(-2, index.clamp(min=0)[..., None].expand(*index.shape, agents.shape[-1]))  # [E, n, F]
+    t = dt * torch.arange(1, horizon + 1, dtype=cur.dtype, device=cur.device)
+    yaw, v = cur[..., AgentFeature.YAW, None], cur[..., AgentFeature.SPEED, None]  # [E, n, 1]
+    cos, sin = torch.cos(yaw).expand(*yaw.shape[:-1], horizon), torch.sin(yaw).expand(*yaw.shape[:-1], horizon)
+    x = cur[..., AgentFeature.X, None] + v * cos * t
+    y = cur[..., AgentFeature.Y, None] + v * sin * t
+    plan = torch.stack([x, y, cos, sin, v * cos, v * sin], dim=-1)
+    return plan * (index >= 0)[..., None, None]

@@ -1,6 +1,6 @@
 """The rules of ``env.*`` (``conf/env/*.yaml``: the real domain's scenario, its Scene export and CBV slots, and
 ``env=mix``'s weights) and ``world.*`` (``conf/world/*.yaml``: who steps it). The envs' constructors check them
-(:class:`forsim.envs.highway.TrafficEnv`, :class:`forsim.envs.batched.BatchedTrafficEnv`,
+(:class:`forsim.envs.batched.BatchedTrafficEnv`,
 :class:`forsim.envs.torch_world.TorchWorld`, :class:`forsim.envs.mix.MixedWorld`) and so does the config check,
 which reads this module without importing torch or highway-env (:mod:`forsim.checks`)."""
 

@@ -95,7 +95,7 @@ class _StageB:
     real: list = field(default_factory=list)
 
     def add(self, env, td, worlds, slots, policy, aligned, reward, horizon) -> None:
-        from forsim.envs.highway import GROUP
+        from forsim.envs.batched import GROUP
         from forsim.policy import scene_of
 
         self.real.append(counterfactuals(env, td, worlds, slots, policy, aligned, reward, horizon, policy.cfg_model))
@@ -168,8 +168,7 @@ def _closed_loop(cfg, planner, reward, aligned, episodes: int, states: int, step
     ``[E, S]``, the Stage B states (:class:`_StageB`) and the frames per decision step."""
     from omegaconf import OmegaConf
 
-    from forsim.envs.batched import make_batched_env
-    from forsim.envs.highway import GROUP
+    from forsim.envs.batched import GROUP, make_batched_env
     from forsim.policy import TrafficPolicy
 
     T = int(cfg.model.horizon)

@@ -32,7 +32,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import step_mdp
 
-from forsim.envs.highway import GROUP
+from forsim.envs.batched import GROUP
 from forsim.features import featurize
 from forsim.policy import scene_of
 from forsim.rollout.center import CenterParadigm
@@ -214,23 +214,14 @@ def play(env, policy, seeds: list[int], steps: int, on_state=None) -> TensorDict
     """The greedy closed loop on ``seeds`` for ``steps`` decision steps each: a batch ``[E, S]`` (as a collector's,
     :meth:`Window.from_batch`), E = ``len(seeds)``.
 
-    ``world=torch`` (``BatchedTrafficEnv``) plays the E episodes side by side, and calls ``on_state(step, env, td)``
-    before each step (``td``: the observation with the policy's outputs); a single highway-env ``TrafficEnv`` plays
-    them one after another, and takes no ``on_state``. Either world goes on stepping after an episode's end (the
-    duration, the AV's crash): no reset, so the steps after it are the earlier rows' run-out
-    (:meth:`Window.from_batch`)."""
-    if env.batch_size:
-        if len(seeds) != env.batch_size[0]:
-            raise ValueError(f"{len(seeds)} seeds for {env.batch_size[0]} worlds")
-        td = env.start(list(range(len(seeds))), seeds)
-        return torch.stack(list(_steps(env, policy, td, steps, on_state)), 1)
-    if on_state is not None:
-        raise ValueError("counterfactual states need world=torch (highway-env's World cannot be copied cheaply)")
-    episodes = []
-    for seed in seeds:
-        env.set_seed(int(seed))
-        episodes.append(torch.stack(list(_steps(env, policy, env.reset(), steps, None)), 0))
-    return torch.stack(episodes, 0)
+    ``env`` (a ``BatchedTrafficEnv`` of E worlds, either world) plays the E episodes side by side, and calls
+    ``on_state(step, env, td)`` before each step (``td``: the observation with the policy's outputs). The worlds go
+    on stepping after an episode's end (the duration, the AV's crash): no reset, so the steps after it are the
+    earlier rows' run-out (:meth:`Window.from_batch`)."""
+    if len(seeds) != env.batch_size[0]:
+        raise ValueError(f"{len(seeds)} seeds for {env.batch_size[0]} worlds")
+    td = env.start(list(range(len(seeds))), seeds)
+    return torch.stack(list(_steps(env, policy, td, steps, on_state)), 1)
 
 
 def _steps(env, policy, td, steps: int, on_state):

@@ -5,7 +5,7 @@ log-std (a parameter, initialised to ``log_std_init``), as a torchrl ``Probabili
 (``IndependentNormal``, keys ``observation -> loc, scale -> action, action_log_prob``); the critic is an
 MLP ``24 -> hidden -> 1`` as a ``ValueOperator`` (``observation -> state_value``).
 
-:class:`FREAPolicy` drives ``TrafficEnv`` with ``cbv_control="direct"``: per occupied slot it builds the
+:class:`FREAPolicy` drives ``BatchedTrafficEnv`` with ``cbv_control="direct"``: per occupied slot it builds the
 observation (:func:`forsim.frea.observation.cbv_observation`), draws a raw action ``u [n, 2]`` and sends the
 control ``clip(u * limits, -limits, limits)``, i.e. acceleration ``3 u0`` [m/s^2] and steering ``0.3 u1``
 [rad]. Acting rules: ``sample`` (training: ``u`` from the Gaussian), ``greedy`` (evaluation: ``u =
@@ -28,7 +28,7 @@ from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.modules.distributions import IndependentNormal
 
 from forsim.device import policy_call
-from forsim.envs.highway import GROUP
+from forsim.envs.batched import GROUP
 from forsim.frea.nets import mlp
 from forsim.frea.observation import cbv_observation, goal_point
 from forsim.policy import scene_of
@@ -87,7 +87,7 @@ class FREAPolicy(nn.Module):
 
     def observe(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """``observation [*B, n, 24]`` of every slot and ``mask [*B, n]`` (slot holds a CBV); ``B`` the env's batch
-        (``[]`` for ``TrafficEnv``, ``[E]`` for the batched world)."""
+        (``[E]`` for ``BatchedTrafficEnv``; ``[]`` for one world's observation)."""
         scene = scene_of(td)
         index = td[GROUP, "agent_index"]
         mask = td[GROUP, "mask"] & (index >= 0)

@@ -47,8 +47,7 @@ from tqdm.auto import tqdm
 from forsim.checkpoint import Checkpointed
 from forsim.checks import check
 from forsim.device import run_device
-from forsim.envs.batched import make_batched_env
-from forsim.envs.highway import GROUP
+from forsim.envs.batched import GROUP, make_batched_env
 from forsim.finetune import collection_seed, total_loss, truncate_scalars
 from forsim.frea.checks import frea_problems
 from forsim.frea.feasibility import FeasibilityModel, frea_budget

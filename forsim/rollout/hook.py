@@ -3,9 +3,9 @@
 Forward simulation is a pure function of the real states and two frozen networks, so it runs over
 all collected (step, CBV) pairs at once after collection rather than step by step inside it; with the
 old policy frozen during collection that is Algorithm 1 exactly. ``ForwardSimulationHook`` is a
-``TensorDictModuleBase``: given a collected batch ``[T]`` (``TrafficEnv`` + ``TrafficPolicy`` keys) it
-writes ``("agents", "returns")`` and ``("agents", "group_advantage")`` ``[T, n, G]`` (zeros for empty
-slots), usable as a collector's ``postproc``; ``rows`` does the same for already flattened rows.
+``TensorDictModuleBase``: given a collected batch ``[*B]`` (``BatchedTrafficEnv`` + ``TrafficPolicy`` keys, e.g. a
+collector's ``[E, T]``) it writes ``("agents", "returns")`` and ``("agents", "group_advantage")`` ``[*B, n, G]``
+(zeros for empty slots), usable as a collector's ``postproc``; ``rows`` does the same for already flattened rows.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from forsim.envs.highway import GROUP
+from forsim.envs.batched import GROUP
 from forsim.policy import scene_of
 from forsim.rollout.forward import ForwardSimulator
 from forsim.scene import Scene
@@ -70,17 +70,16 @@ class ForwardSimulationHook(TensorDictModuleBase):
         return rows
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        agents = td[GROUP]  # [T, n]
-        T, n = agents.batch_size
+        agents = td[GROUP]  # [*B, n]
         mask = agents["mask"] & (agents["agent_index"] >= 0)
-        step, slot = mask.nonzero(as_tuple=True)
+        held = mask.nonzero(as_tuple=True)  # the (*B, slot) index of every held slot
         G = agents["cand_valid"].shape[-1]
-        returns = agents["cand_valid"].new_zeros(T, n, G, dtype=torch.float32)
+        returns = agents["cand_valid"].new_zeros(*mask.shape, G, dtype=torch.float32)
         adv = torch.zeros_like(returns)
-        if len(step):
-            r, a = self.simulate(scene_of(td)[step], agents["agent_index"][step, slot],
-                                 agents["candidates"][step, slot], agents["cand_valid"][step, slot])
-            returns[step, slot], adv[step, slot] = r, a
+        if len(held[0]):
+            r, a = self.simulate(scene_of(td)[held[:-1]], agents["agent_index"][mask], agents["candidates"][mask],
+                                 agents["cand_valid"][mask])
+            returns[mask], adv[mask] = r, a
         agents.set("returns", returns)
         agents.set("group_advantage", adv)
         return td
