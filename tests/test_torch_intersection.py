@@ -99,3 +99,51 @@ def test_frames_on_the_vehicles_on_the_road_only_change_nothing(monkeypatch):
     for name in ("x", "y", "yaw", "speed", "lane", "target_lane", "target_speed", "crashed", "alive", "route_head"):
         assert torch.equal(getattr(compact, name), getattr(full, name)), name
     assert torch.equal(yielding, full_yielding)
+
+
+def _state_differences(a: TorchWorld, b: TorchWorld) -> list[str]:
+    """The names of the state entries (tensors of STATE, HISTORY, the drivers' and the host's) that differ."""
+    from tensordict import TensorDictBase
+
+    def leaves(x):
+        if hasattr(x, "to_tensordict"):
+            x = x.to_tensordict()
+        if isinstance(x, TensorDictBase):
+            return dict(x.items(include_nested=True, leaves_only=True))
+        return {"": x}
+
+    bad = []
+    for name in (*a.STATE, *a.HISTORY):
+        ours, theirs = leaves(getattr(a, name)), leaves(getattr(b, name))
+        bad += [f"{name}{key}" for key in ours if not torch.equal(ours[key], theirs[key])]
+    if a.drivers is not None:
+        bad += [f"drivers.{n}" for n in a.drivers.STATE if not torch.equal(getattr(a.drivers, n), getattr(b.drivers, n))]
+    bad += [n for n in ("curved", "circular_any") if getattr(a.road, n) != getattr(b.road, n)]
+    bad += ["_configs"] if a._configs != b._configs else []
+    return bad
+
+
+@pytest.mark.parametrize("env, dtype, domain", [
+    ("intersection", torch.float64, False),
+    pytest.param("mix", torch.float32, True, marks=pytest.mark.slow),
+])
+def test_episodes_started_from_the_reset_pool_are_those_started_in_place(env, dtype, domain):
+    """The intersection's worlds start their episodes ahead, RESET_POOL at a time, and copy them in: after resets of
+    all worlds, of one, and of two (one seed from the pool, one not), and 60 frames on, every state tensor equals a
+    world's that starts each episode itself (on the mix, with the human drivers' domain)."""
+    from forsim.plain import to_plain
+
+    cfg = compose_cfg(f"env={env}", *(["demos=human"] if domain else []))
+    kwargs = {"dtype": dtype, "domain": to_plain(cfg.demos) if domain else None}
+    pooled, fresh = TorchWorld(cfg.env, batch=4, **kwargs), TorchWorld(cfg.env, batch=4, **kwargs)
+    assert pooled.reset_pool > 0
+    fresh.reset_pool = 0
+    for seeds, envs in (([10, 11, 12, 13], None), ([14], [2]), ([40, 15], [0, 3])):
+        pooled.reset(seeds, envs)
+        fresh.reset(seeds, envs)
+        assert _state_differences(pooled, fresh) == [], seeds
+    assert 16 in pooled._pool_index and 41 in pooled._pool_index  # started ahead: the seeds after 14, after 40
+    for _ in range(60):
+        pooled.step_frame()
+        fresh.step_frame()
+    assert _state_differences(pooled, fresh) == []

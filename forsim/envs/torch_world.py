@@ -636,6 +636,8 @@ def _largest(spec: Any) -> Any:
 # Below this share of a world's slots on the road, a frame's pairwise steps run on those vehicles only (the
 # intersection: ~10 vehicles in the 41-91 slots its arrivals need); above it the gathers would cost more than they save.
 COMPACT_SHARE = 0.75
+# Episodes a world with the intersection starts ahead at once (TorchWorld.reset): its 3 s warm-up costs per call
+RESET_POOL = 32
 
 
 def on_road_first(alive: torch.Tensor, share: float | None = None) -> torch.Tensor | None:
@@ -706,12 +708,13 @@ class HumanDrivers:
     def reset(self, traffic: Traffic, envs: torch.Tensor, drawn: list[dict[str, np.ndarray]],
               slots: list[torch.Tensor] | None = None) -> None:
         """Give the vehicles of worlds ``envs`` their drawn drivers (``HumanDriver.drive_like``), the ``k``-th to the
-        vehicle ``slots[i][k]`` of ``road.vehicles``' ``k``-th (default slot ``k``)."""
+        vehicle ``slots[i][k]`` of ``road.vehicles``' ``k``-th (default slot ``k``); the other slots are cleared, so
+        that a world's state after a reset depends on its seed alone (the episodes of TorchWorld's reset pool)."""
+        for name in self.STATE:
+            getattr(self, name)[envs] = 0
         for i, (e, d) in enumerate(zip(envs.tolist(), drawn, strict=True)):
             n = len(d["desired_speed"])
             self._put(traffic, e, slice(0, n) if slots is None else slots[i], d)
-        for field in (self.wander, self.acts, self.first, self.commands):
-            field[envs] = 0
 
     def arrive(self, traffic: Traffic, e: int, n: int, drawn: dict[str, np.ndarray]) -> None:
         """Make the vehicle arriving in slot ``n`` of world ``e`` the driver ``drawn`` (:meth:`draw` of one)."""
@@ -872,11 +875,21 @@ class TorchWorld:
         self._hist_valid = torch.zeros(self.history, E, N, dtype=torch.bool, device=self.device)
         self.drivers = HumanDrivers(E, N, self.driver_spec, self.dt, frames, dtype, self.device) \
             if self.driver_spec else None
+        # Episodes started ahead (reset_pool): the intersection's reset simulates 3 s on the worlds it starts, a
+        # cost per call rather than per world, so its episodes are started RESET_POOL at a time and copied in
+        self.reset_pool = RESET_POOL if any(k.name == "intersection" for k in self.kinds) else 0
+        self._pool: TorchWorld | None = None
+        self._pool_index: dict[int, int] = {}
 
     # --- episodes ---------------------------------------------------------------------------------------
 
     def reset(self, seeds: Sequence[int], envs: Sequence[int] | torch.Tensor | None = None) -> None:
-        """Start new episodes in worlds ``envs`` (default: all, in order) with highway-env seeds ``seeds``."""
+        """Start new episodes in worlds ``envs`` (default: all, in order) with highway-env seeds ``seeds``.
+
+        With a reset pool (``reset_pool`` > 0: a scenario with the intersection's warm-up), episodes are started
+        ahead in a pool of ``reset_pool`` worlds (the seeds asked, then those after the first one the pool lacked:
+        callers ask for consecutive seeds), and copied into ``envs`` (:meth:`put`): the same state as starting them
+        here, tested."""
         envs = (torch.arange(self.E, device=self.device) if envs is None
                 else torch.as_tensor(envs, dtype=torch.int64, device=self.device).reshape(-1))
         seeds = [int(s) for s in seeds]
@@ -884,6 +897,50 @@ class TorchWorld:
             raise ValueError(f"reset: {len(seeds)} seeds for {len(envs)} worlds")
         if not len(seeds):
             return
+        if not self.reset_pool:
+            self._start(seeds, envs)
+            return
+        if len(set(seeds)) < len(seeds):  # one seed in several worlds: each its own start
+            self._start(seeds, envs)
+            return
+        missing = [s for s in seeds if s not in self._pool_index]
+        if missing:  # a new pool: these seeds, then the next ones from the first missing
+            ahead = [s for s in range(min(missing), min(missing) + self.reset_pool) if s not in seeds]
+            self._fill_pool(seeds + ahead[:max(self.reset_pool - len(seeds), 0)])
+        self.put(envs, self._pool, [self._pool_index.pop(s) for s in seeds])
+
+    def _fill_pool(self, seeds: list[int]) -> None:
+        """A pool of ``len(seeds)`` worlds with new episodes on ``seeds`` (the episodes of the last pool not yet
+        taken are dropped)."""
+        if self._pool is None or self._pool.E != len(seeds):
+            self._pool = self.clone(torch.zeros(len(seeds), dtype=torch.int64, device=self.device))
+            self._pool.reset_pool, self._pool._pool, self._pool._pool_index = 0, None, {}
+        self._pool._start(seeds, torch.arange(len(seeds), device=self.device))
+        self._pool_index = {s: i for i, s in enumerate(seeds)}
+
+    def put(self, envs: torch.Tensor, source: TorchWorld, index: Sequence[int] | torch.Tensor) -> None:
+        """Make worlds ``envs [k]`` copies of the worlds ``index [k]`` of ``source`` (a world of the same config,
+        e.g. a :meth:`clone`): every state tensor, the history, the drivers and the host state, as :meth:`clone`
+        copies them."""
+        envs = torch.as_tensor(envs, dtype=torch.int64, device=self.device).reshape(-1)
+        index = torch.as_tensor(index, dtype=torch.int64, device=self.device).reshape(-1)
+        # the road's flags of the whole batch, as reset sets them: on, once some world's road has such a lane
+        curved = bool(self.road.curved) or bool((source.road.amplitude[index] != 0).any())
+        circular = bool(self.road.circular_any) or bool(source.road.circular[index].any())
+        for name in self.STATE:
+            getattr(self, name)[envs] = getattr(source, name)[index]
+        for name in self.HISTORY:
+            getattr(self, name)[:, envs] = getattr(source, name)[:, index]
+        if self.drivers is not None:
+            for name in self.drivers.STATE:
+                getattr(self.drivers, name)[envs] = getattr(source.drivers, name)[index]
+        for name in self.HOST:
+            for e, i in zip(envs.tolist(), index.tolist(), strict=True):
+                getattr(self, name)[e] = copy.deepcopy(getattr(source, name)[i])
+        self.road.curved, self.road.circular_any = curved, circular
+
+    def _start(self, seeds: list[int], envs: torch.Tensor) -> None:
+        """New episodes on ``seeds`` in the worlds ``envs``, started here (:meth:`reset`'s work)."""
         drawn, roads, configs, topologies, domain_rngs, kinds = [], [], [], [], [], []
         for seed in seeds:
             # World.reset's order of draws: the road (the domain's stream), highway-env's spawn, the drivers
@@ -1051,6 +1108,7 @@ class TorchWorld:
         new.drivers = None if self.drivers is None else self.drivers.clone(index)
         for name in self.HOST:
             setattr(new, name, [copy.deepcopy(getattr(self, name)[i]) for i in index.tolist()])
+        new._pool, new._pool_index = None, {}  # a pool of its own, should it start episodes
         return new
 
     def host_state(self) -> dict[str, list]:
