@@ -900,10 +900,10 @@ class TorchWorld:
         if not self.reset_pool:
             self._start(seeds, envs)
             return
-        if len(set(seeds)) < len(seeds):  # one seed in several worlds: each its own start
-            self._start(seeds, envs)
-            return
         missing = [s for s in seeds if s not in self._pool_index]
+        if len(missing) >= self.reset_pool or len(set(seeds)) < len(seeds):
+            self._start(seeds, envs)  # a pool's worth started here at once, as the pool would; or a seed repeated
+            return
         if missing:  # a new pool: these seeds, then the next ones from the first missing
             ahead = [s for s in range(min(missing), min(missing) + self.reset_pool) if s not in seeds]
             self._fill_pool(seeds + ahead[:max(self.reset_pool - len(seeds), 0)])
