@@ -26,8 +26,8 @@ Shapes (``...`` = any batch dims; a single real state has none):
   lane (same direction) in this Scene, -1 if none. Left / right are highway-env's ``LANE_LEFT`` /
   ``LANE_RIGHT`` (lane id - 1 / + 1 on the same road edge), on the ``d < 0`` / ``d > 0`` side.
 - ``lane_branches``     ``[..., L, B]`` int64 (B = ``MAX_BRANCHES``): the other lanes a vehicle may take at
-  the lane's end besides ``lane_successor`` (a junction's other turns, a roundabout's exit), in
-  highway-env's graph order, -1 where none (or not in this Scene).
+  the lane's end besides ``lane_successor`` (a junction's other turns, a roundabout's exit), those in this
+  Scene first, in highway-env's graph order; -1 where none (or not in this Scene).
 - ``lane_s0``           ``[..., L]`` float32: arc length, along the full highway-env lane, of the
   polyline's first *valid* point (the crop offset): full-lane ``s = lane_s0 + s_polyline``.
 - ``lane_length``       ``[..., L]`` float32: length (arc length) of the full highway-env lane, so the

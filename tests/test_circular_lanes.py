@@ -2,7 +2,7 @@
 (``RoundaboutGenericEnv._make_road``: a two-lane ring of arcs, sine entries and exits, straight access roads) and
 the intersection (``IntersectionEnv._make_road``: straight approaches and exits, circular turns, one lane a road):
 every lane's local coordinates, positions and headings, the closest lane with heading, ``on_lane``,
-``after_end``, ``is_reachable_from``, the arc-length table (``World``'s lane map), the successors and the routing
+``after_end``, ``is_reachable_from``, the arc-length table (the Scene's lane points), the successors and the routing
 table (``next_lane`` with a route), and one road of several networks padded into a batch.
 """
 
@@ -174,33 +174,42 @@ def test_closest_lane_is_get_closest_lane_index(env):
 
 
 @pytest.mark.parametrize("env", NETWORKS)
-def test_arc_length_table_is_worlds_lane_map(env):
+def test_arc_length_table_is_the_lanes_centre_line(env):
     """Each lane's arc-length table (2 points on a straight lane, every 0.5 m on a sine or circular one) is
-    ``World``'s ``_LaneMap`` table; ``arc_length_at`` is its ``arc_length`` and ``centre_points`` its interpolation."""
+    highway-env's centre line: ``lane.position(lon, 0)`` at even ``lon`` from 0 to ``lane.length``, ``s`` the
+    chords' sum; ``arc_length_at`` is that table's ``lon -> s`` (plus the excess beyond the ends) and
+    ``centre_points`` its ``s -> (x, y)``, on the centre line. ``World``'s lane map is this road."""
     _, _, lanes, _ = _setup(env)
     road = _road(env)
-    table = _world(env)._map
-    starts = np.concatenate([[0], np.cumsum([len(t) for t in table.tab_lon])])
+    mine = _world(env)._map.road
+    for name in ("arc_lon", "arc_s", "arc_x", "arc_y", "arc_length", "length", "width", "left", "right", "valid"):
+        assert torch.equal(getattr(mine, name), getattr(road, name)), name
     rng = np.random.default_rng(4)
     lon = torch.as_tensor(np.array([rng.uniform(-5.0, lane.length + 5.0) for lane in lanes]))[None]
     s_got = arc_length_at(road, lon)[0].numpy()
-    s = torch.as_tensor(np.array([rng.uniform(0.0, a, 6) for a in table.length]))[None]
+    s = torch.as_tensor(np.array([rng.uniform(0.0, float(a), 6) for a in road.arc_length[0]]))[None]
     xy_got = centre_points(road, s)[0].numpy()
     for j, lane in enumerate(lanes):
-        n = len(table.tab_lon[j])
-        assert n == (2 if type(lane) is StraightLane else int(np.ceil(lane.length / 0.5)) + 1)
-        np.testing.assert_array_equal(road.arc_lon[0, j, :n].numpy(), table.tab_lon[j])
-        np.testing.assert_array_equal(road.arc_s[0, j, :n].numpy(), table.tab_s_local[j])
-        np.testing.assert_array_equal(road.arc_x[0, j, :n].numpy(), table.tab_x[starts[j]:starts[j + 1]])
-        np.testing.assert_array_equal(road.arc_y[0, j, :n].numpy(), table.tab_y[starts[j]:starts[j + 1]])
-        assert road.arc_length[0, j].item() == table.length[j]
-        assert s_got[j] == pytest.approx(table.arc_length(j, float(lon[0, j])), abs=ATOL_M)
-        query = s[0, j].numpy() + table.offset[j]
-        np.testing.assert_allclose(xy_got[j], np.stack([np.interp(query, table.tab_s, table.tab_x),
-                                                        np.interp(query, table.tab_s, table.tab_y)], -1),
-                                   rtol=0, atol=ATOL_M)
+        n = 2 if type(lane) is StraightLane else int(np.ceil(lane.length / 0.5)) + 1
+        grid = np.linspace(0.0, lane.length, n)
+        xy = np.array([lane.position(float(u), 0.0) for u in grid])
+        chords = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+        np.testing.assert_allclose(road.arc_lon[0, j, :n].numpy(), grid, rtol=0, atol=ATOL_M)
+        np.testing.assert_allclose(road.arc_s[0, j, :n].numpy(), chords, rtol=0, atol=ATOL_M)
+        np.testing.assert_allclose(road.arc_x[0, j, :n].numpy(), xy[:, 0], rtol=0, atol=ATOL_M)
+        np.testing.assert_allclose(road.arc_y[0, j, :n].numpy(), xy[:, 1], rtol=0, atol=ATOL_M)
+        assert road.arc_length[0, j].item() == pytest.approx(chords[-1], abs=ATOL_M)
+        u = float(lon[0, j])
+        inside = min(max(u, 0.0), lane.length)
+        assert s_got[j] == pytest.approx(np.interp(inside, grid, chords) + u - inside, abs=ATOL_M)
+        # on the centre line, between the table's points: within a chord's sagitta (chord^2 / 8 x the curvature)
+        curvature = 1.0 / lane.radius if type(lane) is CircularLane else abs(getattr(lane, "amplitude", 0.0)) \
+            * getattr(lane, "pulsation", 0.0) ** 2
+        foot = np.array([lane.local_coordinates(p) for p in xy_got[j]])
+        np.testing.assert_allclose(foot[:, 1], 0.0, rtol=0, atol=0.5**2 / 8 * curvature + ATOL_M)
+        np.testing.assert_allclose(np.interp(foot[:, 0], grid, chords), s[0, j].numpy(), rtol=0, atol=1e-3)
         if type(lane) is CircularLane:  # the chords fall short of the arc by at most ~(0.5 m)^2 / (24 r) a chord
-            assert 0.0 < lane.length - table.length[j] < 1e-3 * lane.length
+            assert 0.0 < lane.length - chords[-1] < 1e-3 * lane.length
 
 
 @pytest.mark.parametrize("env", NETWORKS)

@@ -318,6 +318,108 @@ def test_merge_crop_keeps_lane_ends_and_nearest_lanes():
     assert (scene.on_road(xy) == full.on_road(xy)).all()
 
 
+def test_roundabout_crop_is_highway_envs_lanes_around_the_av():
+    """The crop on the ring's arcs, against highway-env's own lanes (not the batched world's): the kept lanes are the
+    nearest by ``lane.distance`` (those nearer left out have no two points in the window), each lane's points lie on
+    its centre line ``lane_spacing`` apart from ``max(s_av - crop_back, 0)`` on, its exact ends kept, and its
+    successor is ``next_lane``'s."""
+    from forsim.scene import LANE_RANK_DECIMALS
+
+    cfg = env_cfg("roundabout", max_lanes=12, crop_back=20.0, crop_ahead=40.0)  # a window shorter than the ring
+    sc = cfg["scene"]
+    spacing, back, ahead = sc["lane_spacing"], sc["crop_back"], sc["crop_ahead"]
+    world = World(cfg, seed=3)
+    network = world.road.network
+    lanes = network.lanes_dict()
+    curved = left_out = 0
+    for _ in range(4):
+        for _ in range(15):
+            world.step_frame()
+        scene = world.scene()
+        av = world.av.position
+        names = world.scene_lanes
+        assert len(names) == int(scene.lane_valid.sum()) == 12 and scene.lane_valid[:12].all()
+        distance = {k: round(lane.distance(av), LANE_RANK_DECIMALS) for k, lane in lanes.items()}
+        assert [distance[k] for k in names] == sorted(distance[k] for k in names)
+        for key, lane in lanes.items():  # a nearer lane left out: the window misses it
+            if key not in names and distance[key] < distance[names[-1]]:
+                lon, _ = lane.local_coordinates(av)
+                assert lon - back > lane.length - 1.0 or lon + ahead < 1.0, key
+                left_out += 1
+        for j, key in enumerate(names):
+            lane = lanes[key]
+            mask = scene.lane_point_valid[j]
+            first, count = int(mask.int().argmax()), int(mask.sum())
+            assert count >= 2 and mask[first:first + count].all()
+            pts = scene.lanes[j, mask].double().numpy()
+            coords = np.array([lane.local_coordinates(p) for p in pts])
+            bend = 1.0 / lane.radius if type(lane).__name__ == "CircularLane" else abs(
+                getattr(lane, "amplitude", 0.0)) * getattr(lane, "pulsation", 0.0) ** 2
+            np.testing.assert_allclose(coords[:, 1], 0.0, atol=0.5**2 / 8 * bend + 1e-4)  # the table's chords
+            gaps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+            np.testing.assert_allclose(gaps[1:-1], spacing, atol=2e-3)  # the ends may be clamped closer
+            assert (gaps <= spacing + 2e-3).all()
+            if type(lane).__name__ == "SineLane":  # lon is not the arc length there
+                continue
+            curved += type(lane).__name__ == "CircularLane"
+            s_av, _ = lane.local_coordinates(av)
+            tol = 1e-2 + 1e-3 * lane.length  # a circle's chords fall short of its arc by < 1e-3
+            assert coords[0, 0] == pytest.approx(max(s_av - back, 0.0), abs=tol)
+            assert coords[-1, 0] == pytest.approx(min(s_av + ahead, lane.length), abs=tol)
+            assert float(scene.lane_s0[j]) == pytest.approx(coords[0, 0], abs=tol)
+            assert float(scene.lane_length[j]) == pytest.approx(lane.length, abs=tol)
+            assert float(scene.lane_width[j]) == lane.width
+            nxt = network.next_lane(key, route=None, position=lane.position(lane.length, 0.0))
+            succ = int(scene.lane_successor[j])
+            assert (names[succ] if succ >= 0 else None) == (nxt if nxt != key and nxt in names else None)
+    assert curved >= 16 and left_out >= 2  # the ring's arcs are well covered, and the window leaves lanes out
+
+
+def test_the_crop_of_a_batch_is_each_worlds_crop_alone():
+    """``crop_lanes`` on three worlds of different roads (a ring, a junction, a highway: padded lane slots and
+    tables), exports (spacing, crop, points) and precisions is each world's crop on its own road; and the crop of
+    the highway-env world is ``World.scene``'s."""
+    from forsim.envs.world import scene_topology
+    from forsim.sim.crop import crop_lanes
+    from forsim.sim.road import network_arrays, road_from_arrays
+
+    worlds = [World(env_cfg(name), seed=1) for name in ("roundabout", "intersection", "highway")]
+    for w in worlds:
+        for _ in range(12):
+            w.step_frame()
+    own = [network_arrays(w.road.network) for w in worlds]
+    slots = max(len(a["valid"]) for a in own)
+    tops = [scene_topology(w.road.network, slots) for w in worlds]
+    args = dict(successor=torch.as_tensor(np.stack([tp["successor"] for tp in tops])),
+                branches=torch.as_tensor(np.stack([tp["branches"] for tp in tops])),
+                spacing=torch.tensor([w.lane_spacing for w in worlds], dtype=torch.float64),
+                crop_back=torch.tensor([w.crop_back for w in worlds], dtype=torch.float64),
+                points=torch.tensor([w._crop_args["points"].item() for w in worlds]))
+    av = torch.as_tensor(np.stack([w.av.position for w in worlds]))
+    L, P = 30, 260
+    for dtype in (torch.float64, torch.float32):
+        batch, remap = crop_lanes(road_from_arrays(own, dtype), av.to(dtype), max_lanes=L, pad_points=P, **args)
+        for e, (w, arrays) in enumerate(zip(worlds, own, strict=True)):
+            n = len(arrays["valid"])
+            alone, remap_e = crop_lanes(road_from_arrays([arrays], dtype), av[e:e + 1].to(dtype),
+                                        args["successor"][e:e + 1, :n], args["branches"][e:e + 1, :n],
+                                        args["spacing"][e:e + 1], args["crop_back"][e:e + 1], args["points"][e:e + 1],
+                                        max_lanes=L, pad_points=P)
+            assert remap[e, :n].tolist() == remap_e[0, :n].tolist() and (remap[e, n:] == -1).all()
+            for name, value in alone.items():
+                assert torch.equal(batch[name][e], value[0]), (name, e, dtype)
+            if dtype == torch.float64:  # the world's own call: its first max_lanes lanes, padded to P points
+                scene, k = w.scene(), w.max_lanes
+                own_points = scene.lanes.shape[1]
+                assert not batch["lane_point_valid"][e, :, own_points:].any()
+                for name in ("lanes", "lane_point_valid"):
+                    assert torch.equal(batch[name][e, :k, :own_points], getattr(scene, name)), name
+                for name in ("lane_valid", "lane_s0", "lane_width", "lane_length"):
+                    assert torch.equal(batch[name][e, :k], getattr(scene, name)), name
+                succ = batch["lane_successor"][e, :k]
+                assert torch.equal(torch.where(succ < k, succ, -1), scene.lane_successor)
+
+
 def test_scene_methods_take_batch_and_query_dims():
     a = World(env_cfg("highway"), seed=0).scene()
     b = World(env_cfg("highway"), seed=1).scene()

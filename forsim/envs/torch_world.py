@@ -43,8 +43,9 @@ the host (a few hundred numbers; the intersection's arrivals, a few per decision
 ``device``. ``env=mix`` stays with highway-env: ``world=torch`` with it is a config error (:func:`check_covered`).
 
 Vehicle slot ``n`` of a world is the vehicle's id (0 is the AV, then highway-env's ``road.vehicles`` order),
-as ``World``'s ids. The Scene export follows ``World.scene`` field by field (agent choice and order, history,
-the lane crop), so a policy sees the same Scene from either world (tested on imported states).
+as ``World``'s ids. The Scene export follows ``World.scene`` field by field (agent choice and order, history), and
+its lanes are the same function's (:func:`forsim.sim.crop.crop_lanes`, which ``World`` calls on its one world), so
+a policy sees the same Scene from either world (tested on imported states).
 """
 
 from __future__ import annotations
@@ -67,7 +68,6 @@ from forsim.envs.coverage import COVERED, DTYPE_NAMES
 from forsim.envs.world import draw
 from forsim.plain import to_plain
 from forsim.scene import (
-    LANE_RANK_DECIMALS,
     MAX_BRANCHES,
     N_AGENT_FEATURES,
     ROLE_AV,
@@ -78,14 +78,12 @@ from forsim.scene import (
     Scene,
 )
 from forsim.sim.bicycle import VEHICLE_LENGTH, VEHICLE_WIDTH
+from forsim.sim.crop import crop_lanes
 from forsim.sim.regulation import enforce_road_rules, regulation_period
 from forsim.sim.road import (
     LANE_FIELDS,
     OBSTACLE_FIELDS,
-    arc_length_at,
-    centre_points,
     closest_lane,
-    lane_distance,
     lane_frame,
     network_arrays,
     on_lane,
@@ -296,21 +294,12 @@ def episode_slots(kinds: Sequence[_Kind], dt: float, frames_per_decision: int,
 
 @functools.lru_cache(maxsize=256)
 def _scene_topology(scenario: str, key: tuple, slots: int) -> dict[str, np.ndarray]:
-    """The lane topology the Scene exports, computed by ``World``'s lane map itself (``_LaneMap._successor`` and
-    ``_branches``, one implementation): ``successor [slots]`` (no U-turn successors) and ``branches [slots,
-    MAX_BRANCHES]`` (the other ways on), padded with -1."""
-    from forsim.envs.world import _LaneMap
-    from forsim.sim.road import network_keys
+    """The lane topology the Scene exports (``forsim.envs.world.scene_topology``, ``World``'s own, one
+    implementation): ``successor [slots]`` (no U-turn successors) and ``branches [slots, MAX_BRANCHES]`` (the other
+    ways on), padded with -1."""
+    from forsim.envs.world import scene_topology
 
-    network, _ = _scenario_road(scenario, key)
-    keys = network_keys(network)
-    index = {k: j for j, k in enumerate(keys)}
-    successor = np.full(slots, -1, dtype=np.int64)
-    branches = np.full((slots, MAX_BRANCHES), -1, dtype=np.int64)
-    for j, k in enumerate(keys):
-        successor[j] = _LaneMap._successor(network, k, index)
-        branches[j] = _LaneMap._branches(network, k, index, int(successor[j]))
-    return {"successor": successor, "branches": branches}
+    return scene_topology(_scenario_road(scenario, key)[0], slots)
 
 
 def mdp_target_speed(speed: float, target_speeds: Sequence[float] = MDP_TARGET_SPEEDS) -> float:
@@ -1479,77 +1468,14 @@ class TorchWorld:
         cbv_slot[:, :k] = torch.where(present, cbv_slot_of.gather(1, chosen), -1)
         agent_id = torch.full((E, Na), -1, dtype=torch.int64, device=dev)
         agent_id[:, :k] = torch.where(present, chosen, -1)
-        lanes, remap = self._crop_lanes()
+        lanes, remap = crop_lanes(self.road, xy[:, 0], self.scene_successor, self.scene_branches, self.spacing,
+                                  self.crop_back, self.points, self.max_lanes, self.pad_points)
         route = torch.full((E, Na, ROUTE_LANES), -1, dtype=torch.int64, device=dev)
         ahead = self.route_lanes(ROUTE_LANES).gather(1, chosen[..., None].expand(-1, -1, ROUTE_LANES))  # [E, k, R]
         mapped = remap.gather(1, torch.where(ahead >= 0, ahead, remap.shape[1] - 1).reshape(E, -1)).reshape(ahead.shape)
         route[:, :k] = torch.where(present[..., None], mapped, -1)
         return Scene(agents=agents, agent_valid=valid, role=role, cbv_slot=cbv_slot, agent_id=agent_id,
                      time=self.time.float(), agent_route=route, batch_size=[E], **lanes)
-
-    def _crop_lanes(self) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """The Scene's lane fields ``[E, L, P]`` around each AV, as ``World``'s ``_LaneMap.crop`` (each lane resampled
-        by arc length in its centre-line table), and ``remap [E, La + 1]``: each lane slot's index in the Scene
-        (-1 if not kept; the last entry maps -1)."""
-        road, t = self.road, self.traffic
-        E, La, L, P, own = self.E, self.lane_slots, self.max_lanes, self.pad_points, int(self.points.max())
-        dev = self.device
-        lon, lat = lane_frame(road, t.xy[:, :1])  # [E, 1, La]: the AV on every lane
-        lon, lat = lon[:, 0].double(), lat[:, 0].double()
-        distance = lane_distance(road, lon[:, None], lat[:, None])[:, 0]
-        spacing = self.spacing[:, None, None]  # [E, 1, 1]: each world's scenario's own export
-        grid = spacing * torch.arange(own, device=dev, dtype=torch.float64)  # [E, 1, own]
-        s_av = arc_length_at(road, lon.to(road.length.dtype)).double()
-        s = (s_av - self.crop_back[:, None])[..., None] + grid  # [E, La, own]
-        length = road.arc_length.double()[..., None]
-        eps = 1e-3 * spacing
-        point_ok = (s + spacing > eps) & (s - spacing < length - eps) \
-            & (torch.arange(own, device=dev) < self.points[:, None, None])
-        s = torch.minimum(s.clamp(min=0.0), length)
-        xy = centre_points(road, s.to(road.arc_s.dtype)).double()  # [E, La, own, 2]
-        candidate = (point_ok.sum(-1) >= 2) & road.valid
-        rank = torch.where(candidate, torch.round(distance, decimals=LANE_RANK_DECIMALS), math.inf)
-        kept = torch.sort(rank, dim=1, stable=True).indices[:, :L]  # [E, min(La, L)]
-        kept_ok = candidate.gather(1, kept)
-        nk = kept.shape[1]
-        remap = torch.full((E, La + 1), -1, dtype=torch.int64, device=dev)
-        scene_index = torch.arange(nk, device=dev).expand(E, -1)
-        remap.scatter_(1, torch.where(kept_ok, kept, La), torch.where(kept_ok, scene_index, -1))
-        remap[:, La] = -1
-
-        def take(field, fill, dtype):
-            out = torch.full((E, L), fill, dtype=dtype, device=dev)
-            out[:, :nk] = torch.where(kept_ok, field.gather(1, kept).to(dtype),
-                                       torch.as_tensor(fill, dtype=dtype, device=dev))
-            return out
-
-        def remapped(field):
-            out = torch.full((E, L), -1, dtype=torch.int64, device=dev)
-            ids = field.gather(1, kept)
-            out[:, :nk] = torch.where(kept_ok, remap.gather(1, torch.where(ids >= 0, ids, La)), -1)
-            return out
-
-        lanes = torch.zeros(E, L, P, 2, dtype=torch.float32, device=dev)
-        point_valid = torch.zeros(E, L, P, dtype=torch.bool, device=dev)
-        kept_pts = point_ok.gather(1, kept[..., None].expand(-1, -1, own)) & kept_ok[..., None]
-        kept_xy = xy.gather(1, kept[..., None, None].expand(-1, -1, own, 2))
-        lanes[:, :nk, :own] = (kept_xy * kept_pts[..., None]).float()
-        point_valid[:, :nk, :own] = kept_pts
-        first = kept_pts.to(torch.int8).argmax(-1)
-        s0 = torch.zeros(E, L, dtype=torch.float32, device=dev)
-        kept_s = s.gather(1, kept[..., None].expand(-1, -1, own)).gather(2, first[..., None])[..., 0]
-        s0[:, :nk] = torch.where(kept_ok, kept_s, 0.0).float()
-        fields = dict(
-            lanes=lanes, lane_point_valid=point_valid,
-            lane_valid=torch.arange(L, device=dev).expand(E, -1) < kept_ok.sum(1, keepdim=True),
-            lane_width=take(road.width, 0.0, torch.float32),
-            lane_speed_limit=take(road.speed_limit, 0.0, torch.float32),
-            lane_left=remapped(road.left), lane_right=remapped(road.right),
-            lane_successor=remapped(self.scene_successor),
-            lane_branches=torch.stack([remapped(self.scene_branches[..., b]) for b in range(MAX_BRANCHES)], -1),
-            lane_s0=s0, lane_length=take(road.arc_length, 0.0, torch.float32),
-        )
-        return fields, remap
 
 
 def import_vehicles(torch_world: TorchWorld, env: int, vehicles: Sequence, keys: Sequence[tuple],

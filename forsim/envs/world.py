@@ -23,21 +23,24 @@ Vehicle ids are our own counters, stored on each vehicle as ``vehicle.forsim_id`
 rest in ``road.vehicles`` order at reset; later arrivals get the next ids), so they survive pickling
 and deep copies, unlike ``id(vehicle)``.
 
-State kept in NumPy and exported with one ``torch.from_numpy`` per field:
+State kept:
 
-- a ring buffer of the last ``H`` frames of every vehicle's ``AgentFeature`` row, written every frame.
+- a ring buffer of the last ``H`` frames of every vehicle's ``AgentFeature`` row, written every frame (NumPy,
+  exported with one ``torch.from_numpy`` per field).
   ``ACC`` / ``STEER`` are the command that was applied in the step that led to the frame (highway-env's
   ``vehicle.action`` after ``road.step``), so ``speed[t] = speed[t-1] + ACC[t] * dt``; 0 at reset.
-- the lane map, sampled once per episode (the road is static): per highway-env lane an arc-length
-  table of its centre line (2 points for a straight lane, exact; every 0.5 m for a curved one such as
-  the merge ramp's ``SineLane``), width, speed limit, full length (arc length), left / right
-  neighbours (same ``(from, to)`` edge, index -1 / +1: highway-env's ``LANE_LEFT`` / ``LANE_RIGHT``, on
-  the ``d < 0`` / ``d > 0`` side) and successor (where highway-env's ``next_lane`` takes a vehicle without
-  a route at the lane's end; at a junction, of several branches the one its rule picks) and the other
-  branches there (``Scene.lane_branches``).
-  Each export crops every lane to ``[s_av - crop_back, s_av + crop_ahead]`` around the AV's
-  projection on that lane, resampled at ``lane_spacing`` to ``P`` points (the lane's exact ends are
-  kept as end points), and keeps the ``L`` nearest lanes with at least two points in the window.
+- the lane map, read once per road network (the road is static): the network as a one-world float64
+  ``forsim.sim.road.Road`` (``network_arrays``, as ``TorchWorld`` reads its roads: per highway-env lane an
+  arc-length table of its centre line, 2 points for a straight lane, exact, every 0.5 m for a curved one such
+  as the merge ramp's ``SineLane``; width, speed limit, full length (arc length), left / right neighbours (same
+  ``(from, to)`` edge, index -1 / +1: highway-env's ``LANE_LEFT`` / ``LANE_RIGHT``, on the ``d < 0`` / ``d > 0``
+  side)) and the Scene's topology (``scene_topology``): each lane's successor (where highway-env's
+  ``next_lane`` takes a vehicle without a route at the lane's end; at a junction, of several branches the one
+  its rule picks) and the other branches there (``Scene.lane_branches``).
+  Each export crops the lanes around the AV with ``forsim.sim.crop.crop_lanes``, the batched torch world's
+  crop, on this one world: every lane cropped to ``[s_av - crop_back, s_av + crop_ahead]`` around the AV's
+  projection on that lane, resampled at ``lane_spacing`` to ``P`` points (the lane's exact ends are kept as
+  end points), and the ``L`` nearest lanes with at least two points in the window kept.
 """
 
 from __future__ import annotations
@@ -59,7 +62,6 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from forsim.plain import to_plain
 from forsim.scene import (
-    LANE_RANK_DECIMALS,
     MAX_BRANCHES,
     N_AGENT_FEATURES,
     ROLE_AV,
@@ -69,7 +71,8 @@ from forsim.scene import (
     ROUTE_LANES,
     Scene,
 )
-from forsim.sim.road import centre_table, table_points
+from forsim.sim.crop import crop_lanes
+from forsim.sim.road import network_arrays, network_keys, road_from_arrays
 
 # Scenario names -> highway-env ids. The junctions are highway-env's, with the AV given the route
 # highway-env plans for its ego vehicle: the roundabout's from the south entry to the north exit
@@ -117,49 +120,38 @@ def lane_points(scene_cfg: Mapping) -> int:
     return round(span / float(scene_cfg["lane_spacing"])) + 1
 
 
-class _LaneMap:
-    """Every lane of a static road network as arrays; ``crop`` builds the Scene's lane fields, ``[L, P]``
-    with ``L = max_lanes`` and ``P = pad_points`` (default: the crop's own points; more pads them invalid)."""
+def scene_topology(network, slots: int | None = None) -> dict[str, np.ndarray]:
+    """The lane topology the Scene exports of a highway-env network, its lanes in graph order (``network_keys``, the
+    lane slots of ``network_arrays``): ``successor [slots]`` (``_LaneMap._successor``: no U-turns) and ``branches
+    [slots, MAX_BRANCHES]`` (``_LaneMap._branches``: the other ways on), padded with -1 to ``slots`` (default: the
+    network's lanes)."""
+    keys = network_keys(network)
+    index = {k: j for j, k in enumerate(keys)}
+    n = len(keys) if slots is None else int(slots)
+    successor = np.full(n, -1, dtype=np.int64)
+    branches = np.full((n, MAX_BRANCHES), -1, dtype=np.int64)
+    for j, k in enumerate(keys):
+        successor[j] = _LaneMap._successor(network, k, index)
+        branches[j] = _LaneMap._branches(network, k, index, int(successor[j]))
+    return {"successor": successor, "branches": branches}
 
-    def __init__(self, network, spacing: float, crop_back: float, crop_ahead: float, max_lanes: int,
-                 pad_points: int | None = None):
-        self.spacing, self.back, self.max_lanes = spacing, crop_back, max_lanes
-        self.points = lane_points({"crop_back": crop_back, "crop_ahead": crop_ahead, "lane_spacing": spacing})
-        self.pad_points = self.points if pad_points is None else int(pad_points)
-        keys = [(f, t, i) for f, tos in network.graph.items() for t, lanes in tos.items() for i in range(len(lanes))]
-        self.keys = keys
-        self.lanes = [network.get_lane(k) for k in keys]
-        index = self.index = {k: j for j, k in enumerate(keys)}
+
+class _LaneMap:
+    """A static road network as the Scene export reads it: its lanes' highway-env ``keys`` in graph order and their
+    ``index``, the network as a one-world float64 ``road`` (``forsim.sim.road.network_arrays``, ``TorchWorld``'s
+    builder) and the Scene's topology (:func:`scene_topology`: ``successor [La]`` in NumPy for the route lanes, and
+    ``topology``, ``successor [1, La]`` and ``branches [1, La, MAX_BRANCHES]`` tensors for
+    :func:`forsim.sim.crop.crop_lanes`)."""
+
+    def __init__(self, network):
+        arrays = network_arrays(network)
+        self.keys = arrays["keys"]
+        self.index = {k: j for j, k in enumerate(self.keys)}
         self.network = network
-        tab_lon, tab_s, tab_xy, offsets, lengths = [], [], [], [], []
-        offset = 0.0
-        for lane in self.lanes:
-            table = centre_table(lane, table_points(lane))  # the same table as the batched road's
-            lon, s, xy = table["lon"], table["s"], table["xy"]
-            tab_lon.append(lon)
-            tab_s.append(s)
-            tab_xy.append(xy)
-            offsets.append(offset)
-            lengths.append(s[-1])
-            offset += s[-1] + 10.0 * spacing  # gap: a clipped query never reaches the next lane's table
-        self.tab_lon, self.tab_s_local = tab_lon, tab_s
-        self.straight = np.array([len(t) == 2 for t in tab_lon])
-        self.offset = np.array(offsets)
-        self.length = np.array(lengths)
-        self.tab_s = np.concatenate([s + o for s, o in zip(tab_s, offsets, strict=True)])
-        self.tab_x = np.concatenate([xy[:, 0] for xy in tab_xy])
-        self.tab_y = np.concatenate([xy[:, 1] for xy in tab_xy])
-        self.width = np.array([lane.width_at(0.0) for lane in self.lanes], dtype=np.float32)
-        self.speed_limit = np.array(
-            [Vehicle.MAX_SPEED if lane.speed_limit is None else lane.speed_limit for lane in self.lanes],
-            dtype=np.float32,
-        )
-        self.left = np.array([index.get((f, t, i - 1), -1) if i > 0 else -1 for f, t, i in keys])
-        self.right = np.array([index.get((f, t, i + 1), -1) for f, t, i in keys])
-        self.successor = np.array([self._successor(network, k, index) for k in keys])
-        self.branches = np.array([self._branches(network, k, index, int(self.successor[j]))
-                                  for j, k in enumerate(keys)], dtype=np.int64).reshape(len(keys), MAX_BRANCHES)
-        self.grid = spacing * np.arange(self.points)
+        self.road = road_from_arrays([arrays], torch.float64)
+        topology = scene_topology(network)
+        self.successor = topology["successor"]
+        self.topology = (torch.from_numpy(topology["successor"])[None], torch.from_numpy(topology["branches"])[None])
 
     @staticmethod
     def _turns_back(network, key, nxt) -> bool:
@@ -199,80 +191,6 @@ class _LaneMap:
             if j != successor and j not in out and not cls._turns_back(network, key, (_to, next_to, next_id)):
                 out.append(j)
         return (out + [-1] * MAX_BRANCHES)[:MAX_BRANCHES]
-
-    def arc_length(self, lane_index: int, lon: float) -> float:
-        """highway-env longitudinal coordinate -> arc length along the lane (beyond the ends: + excess)."""
-        if self.straight[lane_index]:
-            return lon
-        tab = self.tab_lon[lane_index]
-        clipped = min(max(lon, 0.0), tab[-1])
-        return float(np.interp(clipped, tab, self.tab_s_local[lane_index])) + lon - clipped
-
-    def crop(self, position: np.ndarray) -> tuple[dict[str, torch.Tensor], np.ndarray, np.ndarray]:
-        """The Scene's lane fields around ``position`` (the AV's), the kept lanes' indices into ``keys``,
-        and ``remap [len(keys) + 1]``: each map lane's index in the Scene (-1 if not kept; the last entry
-        maps -1 to -1)."""
-        coords = [lane.local_coordinates(position) for lane in self.lanes]
-        s_av = np.array([self.arc_length(j, lon) for j, (lon, _) in enumerate(coords)])
-        lon = np.array([c[0] for c in coords])
-        lat = np.array([c[1] for c in coords])
-        raw_length = np.array([lane.length for lane in self.lanes])
-        # highway-env's lane.distance, to rank the lanes
-        distance = np.round(np.abs(lat) + np.maximum(lon - raw_length, 0.0) + np.maximum(-lon, 0.0), LANE_RANK_DECIMALS)
-
-        s = (s_av - self.back)[:, None] + self.grid  # [La, P]
-        length = self.length[:, None]
-        eps = 1e-3 * self.spacing
-        # A point is kept if it is in the lane or the first one beyond an end, clamped onto that end.
-        valid = (s + self.spacing > eps) & (s - self.spacing < length - eps)
-        s = np.clip(s, 0.0, length)
-        query = (s + self.offset[:, None]).ravel()
-        xy = np.stack([np.interp(query, self.tab_s, self.tab_x), np.interp(query, self.tab_s, self.tab_y)], -1)
-        xy = xy.reshape(*s.shape, 2)
-
-        n_valid = valid.sum(1)
-        candidates = np.flatnonzero(n_valid >= 2)
-        kept = candidates[np.argsort(distance[candidates], kind="stable")][: self.max_lanes]
-        k = len(kept)
-        L, P, own = self.max_lanes, self.pad_points, self.points
-        remap = np.full(len(self.lanes) + 1, -1)  # the extra entry maps -1 to -1
-        remap[kept] = np.arange(k)
-
-        lanes = np.zeros((L, P, 2), np.float32)
-        point_valid = np.zeros((L, P), bool)
-        lanes[:k, :own] = xy[kept]
-        point_valid[:k, :own] = valid[kept]
-        first = point_valid[:k].argmax(1)
-        lanes[:k] *= point_valid[:k, :, None]
-
-        def pad(values, fill, dtype):
-            out = np.full(L, fill, dtype)
-            out[:k] = values[kept]
-            return out
-
-        s0 = np.zeros(L, np.float32)
-        s0[:k] = s[kept, first]
-        fields = dict(
-            lanes=torch.from_numpy(lanes),
-            lane_point_valid=torch.from_numpy(point_valid),
-            lane_valid=torch.from_numpy(np.arange(L) < k),
-            lane_width=torch.from_numpy(pad(self.width, 0.0, np.float32)),
-            lane_speed_limit=torch.from_numpy(pad(self.speed_limit, 0.0, np.float32)),
-            lane_left=torch.from_numpy(pad(remap[self.left], -1, np.int64)),
-            lane_right=torch.from_numpy(pad(remap[self.right], -1, np.int64)),
-            lane_successor=torch.from_numpy(pad(remap[self.successor], -1, np.int64)),
-            lane_branches=torch.from_numpy(self._crop_branches(kept, remap)),
-            lane_s0=torch.from_numpy(s0),
-            lane_length=torch.from_numpy(pad(self.length, 0.0, np.float32)),
-        )
-        return fields, kept, remap
-
-    def _crop_branches(self, kept: np.ndarray, remap: np.ndarray) -> np.ndarray:
-        """``[L, MAX_BRANCHES]`` the kept lanes' branches as Scene indices, those in the Scene first."""
-        out = np.full((self.max_lanes, MAX_BRANCHES), -1, np.int64)
-        branches = remap[self.branches[kept]]  # remap's last entry maps -1 to -1
-        out[: len(kept)] = np.take_along_axis(branches, np.argsort(branches < 0, axis=1, kind="stable"), axis=1)
-        return out
 
 
 # --- another driver population (the driving logs' domain, conf/demos/human.yaml) -----------------------
@@ -445,6 +363,12 @@ class World:
         self.max_lanes = int(scene["max_lanes"])
         self.lane_spacing = float(scene["lane_spacing"])
         self.crop_back, self.crop_ahead = float(scene["crop_back"]), float(scene["crop_ahead"])
+        points = lane_points(scene)
+        # crop_lanes' per-world arguments, for the one world: spacing [m], crop behind the AV [m], points
+        self._crop_args = dict(spacing=torch.tensor([self.lane_spacing], dtype=torch.float64),
+                          crop_back=torch.tensor([self.crop_back], dtype=torch.float64),
+                          points=torch.tensor([points]), max_lanes=self.max_lanes,
+                          pad_points=points if pad_points is None else int(pad_points))
         with warnings.catch_warnings():  # gymnasium's "merge-v0 is out of date": v0 is the one we mean
             warnings.filterwarnings("ignore", message=".*out of date.*")
             self.env = gym.make(env_id(cfg["scenario"]), config=highway_config(cfg)).unwrapped
@@ -483,8 +407,7 @@ class World:
                 v.forsim_id = self._next_id
                 self._next_id += 1
         if self._map is None or env.road.network is not self._map_road:
-            self._map = _LaneMap(env.road.network, self.lane_spacing, self.crop_back, self.crop_ahead,
-                                 self.max_lanes, self.pad_points)
+            self._map = _LaneMap(env.road.network)
             self._map_road = env.road.network
         self._overridden = set()
         self._routes: dict[tuple, list[int]] = {}
@@ -742,8 +665,9 @@ class World:
         cbv_slot[:n] = [cbv_slots.get(int(i), -1) for i in sel]
         agent_id = np.full(N, -1, np.int64)
         agent_id[:n] = sel
-        lanes, kept, remap = self._map.crop(self.av.position)
-        self.scene_lanes = [self._map.keys[j] for j in kept]
+        lanes, remap = self._crop_lanes()
+        kept = np.flatnonzero(remap[:-1] >= 0)
+        self.scene_lanes = [self._map.keys[j] for j in kept[np.argsort(remap[kept])]]
         route = np.full((N, ROUTE_LANES), -1, np.int64)
         vehicles = self.env.road.vehicles  # ids (hence chosen) are in this order
         for row, i in enumerate(chosen):
@@ -760,3 +684,11 @@ class World:
             batch_size=[],
             **lanes,
         )
+
+    def _crop_lanes(self) -> tuple[dict[str, torch.Tensor], np.ndarray]:
+        """The Scene's lane fields around the AV (``forsim.sim.crop.crop_lanes`` on this one world, no batch dims)
+        and ``remap [La + 1]``: each map lane's Scene index (-1 if not kept; the last entry maps -1 to -1)."""
+        successor, branches = self._map.topology
+        av = torch.as_tensor(self.av.position, dtype=torch.float64)[None]
+        fields, remap = crop_lanes(self._map.road, av, successor, branches, **self._crop_args)
+        return {name: value[0] for name, value in fields.items()}, remap[0].numpy()

@@ -55,10 +55,11 @@ is edge ``k``: highway-env's ``RoadNetwork.next_lane(index, route, position)`` w
 id (``next_lane_given_next_road``: the same lane id if both roads have as many lanes, else the next road's lane
 closest to the lane's end point); -1 where edge ``k`` does not leave lane ``l``'s end node.
 
-The centre line's arc-length table ``arc_lon, arc_s, arc_x, arc_y [E, La, T]`` is ``forsim.envs.world``'s lane map
-table (2 points for a straight lane, one every ``CURVED_SAMPLE_STEP`` for a sine or circular one, then padded past
-the end with points no query reaches), so that the Scene export resamples lanes as ``World`` does; ``arc_length
-[E, La]`` is a lane's full arc length (on a curved lane the sum of its table's chords, a little under ``length``).
+The centre line's arc-length table ``arc_lon, arc_s, arc_x, arc_y [E, La, T]`` (2 points for a straight lane, one
+every ``CURVED_SAMPLE_STEP`` for a sine or circular one, then padded past the end with points no query reaches) is
+what the Scene export resamples lanes in (:func:`forsim.sim.crop.crop_lanes`, for either world: ``World`` reads
+its network with :func:`network_arrays` too); ``arc_length [E, La]`` is a lane's full arc length (on a curved lane
+the sum of its table's chords, a little under ``length``).
 
 Static obstacles (highway-env's ``road.objects``: the merge's ``Obstacle`` at the end of its acceleration lane)
 are ``obstacle_xy [E, O, 2]``, ``obstacle_lane [E, O]`` and ``obstacle_valid [E, O]``; :mod:`forsim.sim.traffic`
@@ -285,34 +286,41 @@ def after_end(road: Road, lon: torch.Tensor) -> torch.Tensor:
 # --- the centre line by arc length (the Scene export) ----------------------------------------------------
 
 
-def interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
-    """``np.interp`` row by row: ``x [B, Q]`` on the increasing tables ``xp, fp [B, T]`` -> ``[B, Q]`` (the end
-    values beyond the ends). torch has no ``interp``: ``searchsorted`` then the linear blend."""
+def _bracket(x: torch.Tensor, xp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where ``x [..., Q]`` falls in the increasing tables ``xp [..., T]`` (the same leading dims): the segments'
+    first and second points ``j, j + 1`` and the blend weight ``w`` in ``[0, 1]`` (0 / 1 beyond the ends)."""
     T = xp.shape[-1]
     j = (torch.searchsorted(xp.contiguous(), x.contiguous(), right=True) - 1).clamp(0, T - 2)
-    x0, x1 = xp.gather(-1, j), xp.gather(-1, j + 1)
-    f0, f1 = fp.gather(-1, j), fp.gather(-1, j + 1)
-    w = ((x - x0) / (x1 - x0)).clamp(0.0, 1.0)
-    return f0 + w * (f1 - f0)
+    k = j + 1
+    x0 = xp.gather(-1, j)
+    w = ((x - x0) / (xp.gather(-1, k) - x0)).clamp(0.0, 1.0)
+    return j, k, w
+
+
+def _blend(fp: torch.Tensor, j: torch.Tensor, k: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    f0 = fp.gather(-1, j)
+    return f0 + w * (fp.gather(-1, k) - f0)
+
+
+def interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
+    """``np.interp`` row by row: ``x [..., Q]`` on the increasing tables ``xp, fp [..., T]`` (the same leading dims)
+    -> ``[..., Q]`` (the end values beyond the ends). torch has no ``interp``: ``searchsorted`` then the linear
+    blend."""
+    return _blend(fp, *_bracket(x, xp))
 
 
 def arc_length_at(road: Road, lon: torch.Tensor) -> torch.Tensor:
     """``[E, La]`` the arc length [m] along each lane at its longitudinal coordinate ``lon [E, La]`` (beyond the
-    ends: plus the excess), as ``World``'s ``_LaneMap.arc_length``."""
-    E, La = lon.shape
+    ends: plus the excess), interpolated in its centre-line table."""
     clipped = torch.minimum(lon.clamp(min=0.0), road.length)
-    s = interp(clipped.reshape(E * La, 1), road.arc_lon.reshape(E * La, -1), road.arc_s.reshape(E * La, -1))
-    return s.reshape(E, La) + lon - clipped
+    return interp(clipped[..., None], road.arc_lon, road.arc_s)[..., 0] + lon - clipped
 
 
 def centre_points(road: Road, s: torch.Tensor) -> torch.Tensor:
     """``[E, La, P, 2]`` each lane's centre line at arc lengths ``s [E, La, P]`` [m] (within ``[0, arc_length]``),
-    interpolated in its table as ``World``'s lane map."""
-    E, La, P = s.shape
-    flat, tab = s.reshape(E * La, P), road.arc_s.reshape(E * La, -1)
-    x = interp(flat, tab, road.arc_x.reshape(E * La, -1))
-    y = interp(flat, tab, road.arc_y.reshape(E * La, -1))
-    return torch.stack((x, y), -1).reshape(E, La, P, 2)
+    interpolated in its table (the Scene's lane points, :func:`forsim.sim.crop.crop_lanes`)."""
+    where = _bracket(s, road.arc_s)
+    return torch.stack((_blend(road.arc_x, *where), _blend(road.arc_y, *where)), -1)
 
 
 # --- from highway-env ----------------------------------------------------------------------------------
@@ -325,7 +333,7 @@ def network_keys(network) -> list[tuple]:
 
 def table_points(lane) -> int:
     """The points of a highway-env lane's arc-length table: 2 on a ``StraightLane``, else (a ``SineLane``, a
-    ``CircularLane``) one per ``CURVED_SAMPLE_STEP`` (``World``'s lane map)."""
+    ``CircularLane``) one per ``CURVED_SAMPLE_STEP``."""
     from highway_env.road.lane import StraightLane
 
     return 2 if type(lane) is StraightLane else max(2, math.ceil(lane.length / CURVED_SAMPLE_STEP) + 1)
