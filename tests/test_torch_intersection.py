@@ -117,7 +117,8 @@ def _state_differences(a: TorchWorld, b: TorchWorld) -> list[str]:
         ours, theirs = leaves(getattr(a, name)), leaves(getattr(b, name))
         bad += [f"{name}{key}" for key in ours if not torch.equal(ours[key], theirs[key])]
     if a.drivers is not None:
-        bad += [f"drivers.{n}" for n in a.drivers.STATE if not torch.equal(getattr(a.drivers, n), getattr(b.drivers, n))]
+        drivers = a.drivers.STATE
+        bad += [f"drivers.{n}" for n in drivers if not torch.equal(getattr(a.drivers, n), getattr(b.drivers, n))]
     bad += [n for n in ("curved", "circular_any") if getattr(a.road, n) != getattr(b.road, n)]
     bad += ["_configs"] if a._configs != b._configs else []
     return bad
