@@ -1,7 +1,8 @@
 """Figures: metric bar charts, training curves, the rollout-paradigm picture and episode GIFs.
 
 - ``plot_metric_bars(frame, columns, path)``: one bar chart per metric (a panel each), a bar per table
-  row with the std over seeds as error bar; ``forsim.tables`` writes one per table.
+  row with a result, its 95 % bootstrap interval as error bar (± the std over seeds where a cell has none);
+  ``forsim.tables`` and ``forsim.report`` write one per table.
 - ``plot_training_curves(run_dir)``: every fine-tuning scalar of a run (``<run>/finetune/scalars/*.csv``,
   torchrl ``CSVLogger``: ``step,value`` lines, no header) -> ``<run>/training_curves.png``.
 - ``plot_paradigms(scene, center, planner, predictor, cfg, pairs, path)``: for one real state, every
@@ -71,43 +72,75 @@ def _save(fig, path: str | Path, dpi: int = 120) -> Path:
 
 
 def plot_metric_bars(frame: pd.DataFrame, columns: Sequence[str], path: str | Path, title: str | None = None) -> Path:
-    """One bar chart per metric (``columns``: keys of ``forsim.metrics.REGISTRY``): ``frame`` has a row
-    per table row (index: label) and columns ``(metric, "mean" | "std" | "n")``; rows without a result
-    are marked "—". A panel's title is the metric's key, unit and arrow; its best bar (by the metric's
-    direction) is outlined."""
-    labels = list(frame.index)
-    ncols = len(columns) if len(columns) <= 4 else 3
+    """One panel per metric (``columns``: keys of ``forsim.metrics.REGISTRY``), a horizontal bar per table row
+    *with a result* at its mean over seeds. ``frame`` has a row per table row (index: label) and columns
+    ``(metric, "mean" | "std" | "n")``, and optionally ``(metric, "low")``, ``(metric, "high")`` (the cell's 95 %
+    bootstrap interval, NaN where it has none) and ``(metric, "mark")`` (``"best"`` / ``"second"`` / ``""``: the
+    tables' ranking); ``forsim.tables.render.bars_frame`` makes it from a table.
+
+    - Rows without any result (every mean NaN) are not drawn; the footnote names them. A row without a value for
+      one metric (undefined there) is marked "n/a" in that panel.
+    - The error bar is the 95 % interval where the cell has one (black), else ± the std over seeds (grey, and the
+      panel's title says so: S-SW, A-SW and S-WD have no interval).
+    - The bar of the tables' best cell (bold in the table) is outlined.
+    - The title (``title``, wrapped) sits above the panels' own titles (constrained layout: they never overlap)."""
+    import textwrap
+
+    has = frame[[(key, "mean") for key in columns]].apply(pd.to_numeric, errors="coerce").notna().any(axis=1)
+    shown, hidden = frame[has.to_numpy()], [str(label) for label in frame.index[~has.to_numpy()]]
+    labels = [str(label) for label in shown.index]
+    ncols = len(columns) if len(columns) <= 4 else 4 if len(columns) > 9 else 3
     nrows = math.ceil(len(columns) / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 0.32 * len(labels) * nrows + 1.6 * nrows),
-                             squeeze=False)
+    width = 3.3 * ncols + 0.09 * max((len(x) for x in labels), default=10)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width, (0.3 * max(len(labels), 1) + 1.1) * nrows + 1.0),
+                             squeeze=False, sharey=True, layout="constrained")
     y = np.arange(len(labels))
+
+    def column(key: str, stat: str, fill=math.nan) -> np.ndarray:
+        if (key, stat) not in shown.columns:
+            return np.full(len(shown), fill, dtype=object if isinstance(fill, str) else float)
+        values = shown[(key, stat)]
+        return values.fillna("").to_numpy(dtype=object) if isinstance(fill, str) else values.to_numpy(dtype=float)
+
     for ax, key in zip(axes.flat, columns, strict=False):
         metric = get_metric(key)
-        mean = frame[(key, "mean")].to_numpy(dtype=float)
-        std = np.nan_to_num(frame[(key, "std")].to_numpy(dtype=float))
+        mean, std = column(key, "mean"), column(key, "std")
+        low, high, mark = column(key, "low"), column(key, "high"), column(key, "mark", "")
         ok = np.isfinite(mean)
-        colors = ["#8e44ad" if "ForSim" in str(lab) or "Aligned" in str(lab) or "Stepwise" in str(lab)
-                  else "#7f8c8d" for lab in labels]
-        # every metric is >= 0: the error bar stops at 0
-        err = np.stack([np.minimum(std[ok], np.clip(mean[ok], 0, None)), std[ok]])
-        ax.barh(y[ok], mean[ok], xerr=err, color=[c for c, k in zip(colors, ok, strict=True) if k],
-                capsize=3, error_kw={"elinewidth": 1})
-        if ok.any():
-            best = np.nanargmax(mean) if metric.direction == "up" else np.nanargmin(mean)
-            ax.barh([y[best]], [mean[best]], fill=False, edgecolor="black", linewidth=1.5)
+        interval = ok & np.isfinite(low) & np.isfinite(high)
+        spread = ok & ~interval & np.isfinite(std)
+        colors = np.array(["#b99ad0" if "ForSim" in lab or "Aligned" in lab or "Stepwise" in lab else "#c5cacd"
+                           for lab in labels], dtype=object)
+        edges = np.array(["black" if m == "best" else "none" for m in mark], dtype=object)
+        ax.barh(y[ok], mean[ok], color=list(colors[ok]), edgecolor=list(edges[ok]), linewidth=1.4)
+        if interval.any():
+            xerr = [mean[interval] - low[interval], high[interval] - mean[interval]]
+            ax.errorbar(mean[interval], y[interval], xerr=xerr, fmt="none", ecolor="black", elinewidth=1.5,
+                        capsize=3.5, capthick=1.5)
+        if spread.any():
+            ax.errorbar(mean[spread], y[spread], xerr=std[spread], fmt="none", ecolor="#666666", elinewidth=1.3,
+                        capsize=3, capthick=1.3)
         for k in np.flatnonzero(~ok):
-            ax.text(0, y[k], " — (no result)", va="center", ha="left", color="#555555", fontsize=7)
+            ax.text(0, y[k], " n/a", va="center", ha="left", color="#555555", fontsize=7)
+        ax.axvline(0, color="#444444", linewidth=0.6)
         ax.set_yticks(y, labels, fontsize=8)
-        ax.set_ylim(len(labels) - 0.5, -0.5)  # every row, first on top, with or without a bar
+        ax.set_ylim(len(labels) - 0.5, -0.5)  # first row on top
         unit = f" [{metric.unit}]" if metric.unit else ""
-        ax.set_title(f"{key}{unit} {metric.arrow}", fontsize=10)
+        ax.set_title(f"{key}{unit} {metric.arrow}" + (" (± std)" if spread.any() and not interval.any() else ""),
+                     fontsize=10)
         ax.grid(axis="x", alpha=0.3)
         ax.tick_params(axis="x", labelsize=8)
     for ax in list(axes.flat)[len(columns):]:
         ax.axis("off")
+    notes = ["bar: mean over seeds; black error bar: 95 % bootstrap interval over the evaluation episodes; grey: "
+             "± std over seeds (no interval); outlined: the table's best"]
+    if hidden:
+        notes.append("not drawn (no result): " + ", ".join(hidden))
+    fig.supxlabel("\n".join(line for note in notes for line in textwrap.wrap(note, width=int(width * 16),
+                                                                           break_on_hyphens=False)),
+                  fontsize=8, color="#333333")
     if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+        fig.suptitle("\n".join(textwrap.wrap(title, width=int(width * 11))), fontsize=11)
     return _save(fig, path)
 
 

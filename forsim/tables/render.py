@@ -226,6 +226,19 @@ def results_frame(runs: Sequence[Run]) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=[*IDENTITY, "status", "reason", "failed", "path", "tables", *keys])
 
 
+def bars_frame(result: TableResult) -> pd.DataFrame:
+    """``forsim.viz.plot_metric_bars``'s input: ``TableResult.frame`` (mean, std, n per metric) and each cell's 95 %
+    bootstrap interval (``low``, ``high``: NaN where it has none) and mark (``best`` / ``second`` / ``""``)."""
+    frame = result.frame()
+    frame.index = [_label(line) for line in result.lines]  # as the table prints them: "(ref.)" marks a reference row
+    for m in result.table.columns:
+        cells = [result.cells[line.key][m] for line in result.lines]
+        frame[(m, "low")] = [c.interval.low for c in cells]
+        frame[(m, "high")] = [c.interval.high for c in cells]
+        frame[(m, "mark")] = [c.mark for c in cells]
+    return frame
+
+
 def _write_text(path: Path, text: str) -> Path:
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
     return path
@@ -257,8 +270,8 @@ def write_outputs(markdown: str, results: Sequence[TableResult], runs: Sequence[
         if figures:
             for r in results:
                 suffix = "" if sum(x.table.name == r.table.name for x in results) == 1 else f"_{r.env}_{r.budget}"
-                files.append(viz.plot_metric_bars(r.frame(), r.table.columns, out / f"bars_{r.slug}{suffix}.png",
-                                                  title=r.title))
+                files.append(viz.plot_metric_bars(bars_frame(r), r.table.columns,
+                                                  out / f"bars_{r.slug}{suffix.replace('/', '_')}.png", title=r.title))
         if curves:
             files += [viz.plot_training_curves(run.path) for run in runs
                       if run.scenario is None and viz.scalar_files(run.path)]
