@@ -51,7 +51,6 @@ import os
 import platform
 import re
 import shlex
-import subprocess
 import sys
 import tempfile
 import textwrap
@@ -63,6 +62,7 @@ from pathlib import Path
 import pandas as pd
 
 from forsim.cache import atomic_write
+from forsim.provenance import CODE_PREFIX, MACHINE_PREFIX, code_version
 
 log = logging.getLogger("forsim.report")
 
@@ -718,6 +718,8 @@ class RunTime:
     source: str  # "run.log" | "file times"
     origin: Path | None = None  # the folder its run.log says it ran in, where that is another one
     threads: str = ""
+    code: str = ""  # its run.log's code line (forsim.provenance), the last attempt's
+    machine: str = ""
 
     @property
     def seconds(self) -> float:
@@ -728,7 +730,7 @@ def run_time(path: Path) -> RunTime | None:
     """A run's attempts (start, end) from its ``run.log`` (one per "forsim run:" line), else from its files' times."""
     log_file = path / "run.log"
     attempts: list[list[datetime]] = []
-    origin, threads = None, ""
+    origin, threads, code, host = None, "", "", ""
     if log_file.is_file():
         for line in log_file.read_text(errors="replace").splitlines():
             m = STAMP.match(line)
@@ -744,8 +746,12 @@ def run_time(path: Path) -> RunTime | None:
                     origin = named
             if "] - threads: " in line and not threads:
                 threads = line.split("] - threads: ", 1)[1].strip()
+            for prefix in (CODE_PREFIX, MACHINE_PREFIX):
+                if f"] - {prefix}" in line:
+                    value = line.split(f"] - {prefix}", 1)[1].strip()
+                    code, host = (value, host) if prefix == CODE_PREFIX else (code, value)
     if attempts:
-        return RunTime(path, [(a, b) for a, b in attempts], "run.log", origin, threads)
+        return RunTime(path, [(a, b) for a, b in attempts], "run.log", origin, threads, code, host)
     files = [p for p in (path / ".hydra" / "config.yaml", path / "metrics.csv", path / "episode_metrics.csv",
                          path / "finetune.pt") if p.exists()]
     if not files:
@@ -848,15 +854,21 @@ def sweep_commands(folder: Path, runs) -> tuple[list[str], list[str]]:
 
 
 def git_commit() -> str:
-    try:
-        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown (no git here)"
-    changed = len(dirty.splitlines())
-    return f"`{head}`" + (f" with uncommitted changes to {changed} tracked file(s)" if changed else "")
+    """The code at report time (:func:`forsim.provenance.code_version`), as Markdown."""
+    version = code_version(REPO)
+    return f"`{version.split()[0]}`" + version[len(version.split()[0]):] if not version.startswith("unknown") \
+        else version
+
+
+def _code_lines(codes: dict[str, list[str]], runs: int) -> list[str]:
+    """The runs' commits from their ``run.log`` code lines, and the code at report time for the others."""
+    lines = [f"- `{code.split()[0]}`{code[len(code.split()[0]):]}: {len(names)} run(s), e.g. {names[0]}"
+             for code, names in sorted(codes.items(), key=lambda kv: -len(kv[1]))]
+    recorded = sum(len(v) for v in codes.values())
+    if recorded < runs:
+        lines.append(f"- {runs - recorded} run(s) record no commit (they predate the `code:` line of `run.log`). "
+                     f"The code at report time: {git_commit()} (not necessarily theirs).")
+    return lines
 
 
 def cluster_line() -> str:
@@ -873,7 +885,7 @@ def provenance_section(folders: Sequence[Path], report, argv: Sequence[str]) -> 
 
     whole = [r for r in report.runs if r.scenario is None]
     lines = ["## How these results were made", "", "### Commands", ""]
-    rows, all_notes, threads = [], [], set()
+    rows, all_notes, threads, codes, hosts = [], [], set(), {}, set()
     for folder in folders:
         root = folder.resolve()
         runs = [r for r in whole if root == r.path.resolve() or root in r.path.resolve().parents]
@@ -882,6 +894,10 @@ def provenance_section(folders: Sequence[Path], report, argv: Sequence[str]) -> 
         lines += [f"  - {c}" for c in commands] or ["  - unknown (no multirun.yaml, no .hydra records)"]
         times = [t for t in (run_time(r.path) for r in runs) if t is not None]
         threads |= {t.threads for t in times if t.threads}
+        for t in times:
+            if t.code:
+                codes.setdefault(t.code, []).append(t.path.name)
+        hosts |= {t.machine for t in times if t.machine}
         unfinished = sum(r.status != "ok" for r in runs)
         if times:
             cells, timing_notes = timing_text(times, unfinished)
@@ -894,11 +910,11 @@ def provenance_section(folders: Sequence[Path], report, argv: Sequence[str]) -> 
     lines += ["", "The tables and the claims of the same folders, as files of their own: "
               f"`python -m forsim.tables {names} --out DIR`, `python -m forsim.claims {names} --out DIR`. This page: "
               f"`python -m forsim.report {' '.join(shlex.quote(a) for a in argv)}`.", "",
-              "### Code", "", f"The runs record no commit. The code at report time: {git_commit()} "
-              "(`git rev-parse HEAD` when this page was made, not necessarily the runs' code).", "",
-              "### Machine", "",
+              "### Code", "", *_code_lines(codes, len(whole)), "",
+              "### Machine", "", *(f"- the runs' (`run.log`): {h}" for h in sorted(hosts)),
               f"This page was made on {platform.platform()} ({platform.machine()}), {os.cpu_count()} CPU cores, "
-              f"Python {platform.python_version()}, torch {torch.__version__}; the runs record no machine"
+              f"Python {platform.python_version()}, torch {torch.__version__}"
+              + ("" if hosts else "; the runs record no machine")
               + (f"; their run.log threads line: {'; '.join(sorted(threads))}" if threads else "") + ".", "",
               "### Wall time", "",
               "From the runs' `run.log` time stamps (first to last line of each attempt): the sweep's earliest start "

@@ -76,6 +76,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     from forsim.finetune import finetune_stage
     from forsim.frea import feasibility_stage, frea_stage
     from forsim.pretrain import pretrain_stage
+    from forsim.provenance import CODE_PREFIX, MACHINE_PREFIX, code_version, machine
     from forsim.recipes import recipe_of
     from forsim.threads import describe as describe_threads
     from forsim.threads import set_threads
@@ -86,6 +87,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     log.info("forsim run: %s", describe(cfg))
     log.info("run folder: %s", run_dir)
     log.info("threads: %s", describe_threads())
+    log.info("%s%s", CODE_PREFIX, code_version())
+    log.info("%s%s", MACHINE_PREFIX, machine())
     if not uses_forward_simulation(cfg.algo):
         log.info("algo=%s does not forward-simulate: rollout=%s and others=%s are recorded but not used",
                  cfg.algo.name, cfg.rollout.name, cfg.others.name)

@@ -60,6 +60,8 @@ def write_run(sweep: Path, name: str, seed: int, finished: bool = True) -> Path:
         log += [f"{stamp(start)}[forsim][INFO] - forsim run: env=mix algo={algo} seed={seed}",
                 f"{stamp(start)}[forsim][INFO] - run folder: {folder.resolve()}",
                 f"{stamp(start)}[forsim][INFO] - threads: 1 intra-op threads",
+                *([f"{stamp(start)}[forsim][INFO] - code: {'ab12' * 10}",
+                   f"{stamp(start)}[forsim][INFO] - machine: TestOS (x86_64), 2 CPU cores"] if seed == 0 else []),
                 f"{stamp(end)}[forsim][INFO] - stage evaluate done in 1.0 s"]
     (folder / "run.log").write_text("\n".join(log) + "\n")
     if not finished:
@@ -237,7 +239,9 @@ def test_the_page_shows_the_sweeps_results(sweep, tmp_path, monkeypatch):
     assert (f"| `{sweep}` | 6 / 8 | 2026-01-01 10:00:00 | 2026-01-01 11:05:00 | 1 h 05 min | "
             f"{total // 60} h {total % 60:02d} min | 2 |") in page
     assert "1 run(s) resumed" in page and "2 run(s) unfinished" in page and "ran in 2 parts" in page
-    assert "hydra/launcher=submitit_slurm" in page and "The runs record no commit" in page
+    assert "hydra/launcher=submitit_slurm" in page
+    # the code and machine the runs logged (seed 0's here), and a plain word on the runs that logged none
+    assert f"`{'ab12' * 10}`: " in page and "TestOS (x86_64), 2 CPU cores" in page and "record no commit" in page
 
     # The figures: one per table, the rows with a result only; the curves; the fidelity chart.
     bars = {f"bars_table_I_mix{s}_torch_small.png" for s in ("", "_highway", "_roundabout")}

@@ -67,8 +67,9 @@ colour, see the file's header), ``results.csv`` (one row per run: identity, stat
 table rows it fed, metrics), ``tables.csv`` (one row per cell: mean, std, n, the interval and its
 episodes, or why there is none), ``paired.csv`` (one row per paired difference: value, interval, seeds,
 pairs, whether it excludes 0), a bar chart per table (``bars_table_<T>.png``, one panel per metric,
-the rows with a result, error bars = the cell's 95 % interval, else the std over seeds) and, unless ``--no-curves``, ``training_curves.png`` in every run folder
-that has fine-tuning scalars; the Markdown is printed. Where no table can be made (no run folder, none
+the rows with a result, error bars = the cell's 95 % interval, else the std over seeds) and, unless
+``--no-curves``, ``training_curves.png`` in every run folder that has fine-tuning scalars; the Markdown is
+printed. Where no table can be made (no run folder, none
 with an identity, none in a row of a table) it writes nothing and exits 1 with a message naming the
 folders.
 """
