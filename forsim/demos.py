@@ -239,12 +239,17 @@ def _batched_episodes(world, seeds: list[int], episodes: list[int], duration: fl
 # --- cache ------------------------------------------------------------------------------------------
 
 
+def env_key(cfg_env: Any) -> dict:
+    """``cfg.env`` as the caches' keys hold it: its keys but ``_target_`` (the class that plays the real domain,
+    whose name a result does not depend on)."""
+    return {k: v for k, v in to_plain(cfg_env).items() if k != "_target_"}
+
+
 def demos_key(cfg: Any) -> dict:
     """Exactly the config the logs depend on (plus the logs' format version)."""
-    cfg_env = to_plain(cfg.env)
     return {
         "version": DEMOS_VERSION,
-        "env": cfg_env,
+        "env": env_key(cfg.env),
         "domain": to_plain(cfg.demos),
         "demos": to_plain(cfg.budget.demos),
         "horizon": int(cfg.model.horizon),

@@ -279,3 +279,13 @@ def test_a_scenario_without_road_draws_in_the_logs_domain_is_refused_before_any_
     with open_dict(frea):
         del frea.demos.road["highway"]
     validate(frea)
+
+
+def test_every_env_config_targets_the_env_class():
+    """``cfg.env`` is instantiable: its ``_target_`` is the env class (a renamed class would leave a dead name)."""
+    from hydra.utils import get_class
+
+    from forsim.envs.batched import BatchedTrafficEnv
+
+    for choice in choices("env"):
+        assert get_class(make(f"env={choice}").env._target_) is BatchedTrafficEnv, choice

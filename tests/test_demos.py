@@ -156,3 +156,15 @@ def test_logs_built_in_worker_processes_are_the_serial_logs():
     parallel = demos.build_demos(cfg.env, seeds, 3.0, 10, progress=False, domain=cfg.demos, workers=2)
     assert serial.batch_size == parallel.batch_size and bool((serial == parallel).all())
     assert serial["episode"].unique().tolist() == [0, 1, 2, 3]
+
+
+def test_the_caches_keys_hold_what_the_real_domain_is_not_the_class_that_plays_it():
+    """The driving logs' (and so pre-training's) key changes with a key of the scenario, not with ``env._target_``
+    (a renamed env class leaves every cache valid)."""
+    from forsim.pretrain import pretrain_key
+
+    cfg = compose(["env=highway"])
+    renamed = compose(["env=highway", "env._target_=some.other.Env"])
+    denser = compose(["env=highway", "env.highway.vehicles_count=30"])
+    assert demos.demos_key(cfg) == demos.demos_key(renamed) and pretrain_key(cfg) == pretrain_key(renamed)
+    assert demos.demos_key(cfg) != demos.demos_key(denser)

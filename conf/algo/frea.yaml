@@ -6,7 +6,7 @@ defaults:
   - _self_
 name: frea
 recipe: frea            # forsim.run: forsim.frea's own stages (feasibility, PPO from scratch), then the evaluation
-cbv_control: direct     # forsim.envs.highway: the CBVs act through (acceleration, steering), not the PID tracker
+cbv_control: direct     # forsim.envs.batched: the CBVs act through (acceleration, steering), not the PID tracker
 control_limits:         # action u in R^2 -> control clip(u * limit, -limit, limit)
   acceleration: 3.0     # [m/s^2]
   steering: 0.3         # [rad]

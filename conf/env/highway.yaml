@@ -1,6 +1,6 @@
 # highway-env `highway-v0`: a straight multi-lane road with IDM/MOBIL background traffic.
 name: highway
-_target_: forsim.envs.highway.TrafficEnv
+_target_: forsim.envs.batched.BatchedTrafficEnv
 scenario: highway
 dt: 0.1                 # simulation step [s]: highway-env at 10 Hz
 decision_period: 0.5    # real decision step [s]; a multiple of dt (the policy acts at 2 Hz)

@@ -6,7 +6,7 @@
 # and `randomize_behavior()` (10 at reset, then after every decision step with `spawn_probability`),
 # and removed once they have left it.
 name: intersection
-_target_: forsim.envs.highway.TrafficEnv
+_target_: forsim.envs.batched.BatchedTrafficEnv
 scenario: intersection
 dt: 0.1                 # simulation step [s]: highway-env at 10 Hz
 decision_period: 0.5    # real decision step [s]; a multiple of dt (the policy acts at 2 Hz)

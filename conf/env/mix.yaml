@@ -13,7 +13,7 @@ defaults:
   - intersection@scenarios.intersection
   - _self_
 name: mix
-_target_: forsim.envs.highway.TrafficEnv
+_target_: forsim.envs.batched.BatchedTrafficEnv
 _recursive_: false      # the scenarios' configs are data for forsim.envs.mix, not objects to build
 scenario: mix
 mix:                    # scenario -> weight (>= 0; 0 leaves it out), normalised to probabilities

@@ -4,7 +4,7 @@
 # does (random lanes of the ring and the access roads, 7 m apart, 14 +- 2 m/s), each with a route to a
 # random exit (`plan_route_to`) and `randomize_behavior()`'s IDM parameters.
 name: roundabout
-_target_: forsim.envs.highway.TrafficEnv
+_target_: forsim.envs.batched.BatchedTrafficEnv
 scenario: roundabout
 dt: 0.1                 # simulation step [s]: highway-env at 10 Hz
 decision_period: 0.5    # real decision step [s]; a multiple of dt (the policy acts at 2 Hz)

@@ -37,7 +37,7 @@ from torch import nn
 
 from forsim.cache import cached, config_hash, entry_path
 from forsim.checks import check
-from forsim.demos import SEED_OFFSETS, SEED_STRIDE, episode_seeds, world_key
+from forsim.demos import SEED_OFFSETS, SEED_STRIDE, env_key, episode_seeds, world_key
 from forsim.device import run_device
 from forsim.frea.checks import feasibility_problems
 from forsim.frea.nets import mlp
@@ -140,7 +140,7 @@ def feasibility_key(cfg: Any) -> dict:
 
     plain = OmegaConf.to_container(cfg, resolve=True)
     budget = frea_budget(cfg)
-    key = {"version": CACHE_VERSION, "env": plain["env"], "feasibility": plain["algo"]["feasibility"],
+    key = {"version": CACHE_VERSION, "env": env_key(plain["env"]), "feasibility": plain["algo"]["feasibility"],
            "control_limits": plain["algo"]["control_limits"], "budget": budget["feasibility"]}
     world = world_key(cfg)
     if world:  # the batched world's logs depend on how many worlds share the steps
