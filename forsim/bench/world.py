@@ -10,7 +10,8 @@
    episodes per second (an episode is ``duration / decision_period`` decision steps).
 
 Printed last: the ratio torch / highway-env of decision steps per second at each E, and of closed-loop episodes
-per second.
+per second; before it, the closed loop's time per world split between the policy and the env, and the ratio the
+policy's time alone would allow.
 """
 
 from __future__ import annotations
@@ -129,17 +130,26 @@ def _closed_loop(cfg, args) -> tuple[float, float]:
     single = make_batched_env(cfg, batch=1, world="highway_env", seed=args.seed)
     overrides = [f"model={args.model}", f"env={args.env}", "world=torch", f"device={args.device}"]
     batched = make_batched_env(compose(overrides), batch=args.closed_loop, seed=args.seed)
-    rates = []
+    rates, split = [], []
     for env, worlds in ((single, 1), (batched, args.closed_loop)):
         td = env.reset()
         td = step_mdp(env.step(policy(td)))  # warm-up
-        t0 = time.perf_counter()
+        acting = stepping = 0.0
         for _ in range(args.closed_loop_steps):
-            td = env.maybe_reset(step_mdp(env.step(policy(td))))
-        per_step = (time.perf_counter() - t0) / args.closed_loop_steps
+            t0 = time.perf_counter()
+            td = policy(td)
+            t1 = time.perf_counter()
+            td = env.maybe_reset(step_mdp(env.step(td)))
+            acting, stepping = acting + t1 - t0, stepping + time.perf_counter() - t1
+        per_step = (acting + stepping) / args.closed_loop_steps
         rates.append(worlds / per_step / steps_per_episode)
+        per_world = 1000 / args.closed_loop_steps / worlds  # [ms] per world and decision step, of seconds in all
+        split.append((acting * per_world, stepping * per_world))
     print(f"closed loop ({args.model} planner driving {int(cfg.env.n_cbv)} CBVs per world, greedy, Scene and reward): "
           f"highway-env {rates[0]:.3f} episodes/s, torch E={args.closed_loop} {rates[1]:.3f} episodes/s")
+    print(f"  per world and decision step, policy / env (world, Scene, selection, reward, resets): highway-env "
+          f"{split[0][0]:.2f} / {split[0][1]:.2f} ms, torch {split[1][0]:.2f} / {split[1][1]:.2f} ms; the policy alone "
+          f"would allow {sum(split[0]) / split[1][0]:.0f}x")
     with HostSyncs() as syncs:  # after the timing: counting costs Python time per torch call
         for _ in range(args.closed_loop_steps):
             td = batched.maybe_reset(step_mdp(batched.step(policy(td))))
