@@ -143,6 +143,71 @@ def _take(x: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
     return torch.take_along_dim(x, j.unsqueeze(-1), dim=-1).squeeze(-1)
 
 
+# The nearest segment is searched in blocks of SEGMENT_BLOCK segments: each block's bounding box gives a lower bound
+# on the distance to its segments, the distances are computed in the NEAR_BLOCKS nearest blocks only, and a query
+# whose next block could hold a segment as near (within BOUND_MARGIN) is searched in full. The chosen segment is
+# the full search's (the lowest index of the nearest), so the results are the same to the bit (tested).
+SEGMENT_BLOCK = 16
+NEAR_BLOCKS = 2
+BOUND_MARGIN = 1e-2  # [m] far beyond float32's rounding of the bound and of the distance at a few km
+
+
+def _segment_distances(points: torch.Tensor, a: torch.Tensor, unit: torch.Tensor, length: torch.Tensor,
+                       seg_valid: torch.Tensor) -> torch.Tensor:
+    """``[..., S]`` squared distance of ``points [..., 2]`` to each valid segment (inf for the others)."""
+    rel = points.unsqueeze(-2) - a
+    t = (rel * unit).sum(-1)
+    cross = unit[..., 0] * rel[..., 1] - unit[..., 1] * rel[..., 0]
+    t_clamped = torch.minimum(t.clamp_min(0.0), length)
+    return torch.where(seg_valid, (t - t_clamped) ** 2 + cross**2, torch.inf)
+
+
+def _nearest_segment(points: torch.Tensor, polyline: torch.Tensor, valid: torch.Tensor, a: torch.Tensor,
+                     unit: torch.Tensor, length: torch.Tensor, seg_valid: torch.Tensor) -> torch.Tensor:
+    """``[...]`` the index of the valid segment nearest to ``points [..., 2]`` (the lowest of equally near ones; 0
+    where none is valid): the argmin of :func:`_segment_distances`, searched block by block (``SEGMENT_BLOCK``)."""
+    S, B = seg_valid.shape[-1], SEGMENT_BLOCK
+    blocks = math.ceil(S / B)
+    if blocks <= NEAR_BLOCKS + 1:
+        return _segment_distances(points, a, unit, length, seg_valid).argmin(dim=-1)
+    # each block's box around its valid points (segment k of block b runs between points bB + k and bB + k + 1):
+    # the distance to the box bounds the distance to the block's segments
+    pad = blocks * B + 1 - polyline.shape[-2]
+    pts = torch.nn.functional.pad(polyline, (0, 0, 0, pad)).unfold(-2, B + 1, B)  # [..., blocks, 2, B + 1]
+    ok = torch.nn.functional.pad(valid, (0, pad)).unfold(-1, B + 1, B)[..., None, :]  # [..., blocks, 1, B + 1]
+    lo = torch.where(ok, pts, torch.inf).amin(-1)  # [..., blocks, 2]
+    hi = torch.where(ok, pts, -torch.inf).amax(-1)
+    q = points.unsqueeze(-2)
+    outside = torch.maximum(torch.maximum(lo - q, q - hi), torch.zeros((), dtype=q.dtype, device=q.device))
+    bound = torch.where(ok.any(-1)[..., 0], outside.norm(dim=-1), torch.inf)  # [..., blocks]; inf: no valid point
+    near = torch.topk(bound, NEAR_BLOCKS + 1, dim=-1, largest=False, sorted=True)
+    chosen = near.indices[..., :NEAR_BLOCKS].sort(dim=-1).values  # ascending: ties go to the lowest index
+    index = (chosen[..., None] * B + torch.arange(B, device=chosen.device)).flatten(-2)
+    index = index.clamp(max=S - 1)  # a padded segment (past the end) repeats the last one, which is no nearer
+    lead = index.shape[:-1]
+    # the chosen segments, gathered by flat row offsets (a broadcast view of the polyline's rows, not a copy)
+    table = torch.stack([a[..., 0], a[..., 1], unit[..., 0], unit[..., 1], length, seg_valid.to(length.dtype)], -1)
+    rows = torch.arange(math.prod(seg_valid.shape[:-1]), device=index.device).reshape(seg_valid.shape[:-1])
+    picked = table.reshape(-1, 6)[rows.broadcast_to(lead)[..., None] * S + index]  # [..., 2 B, 6]
+    dist = _segment_distances(points, picked[..., 0:2], picked[..., 2:4], picked[..., 4], picked[..., 5] > 0)
+    best, k = dist.min(dim=-1)
+    j = index.gather(-1, k[..., None])[..., 0]
+    # exact where the next block is farther than the nearest segment found (or no valid block is left out)
+    settled = (near.values[..., NEAR_BLOCKS] - BOUND_MARGIN > best.sqrt()) | torch.isinf(near.values[..., NEAR_BLOCKS])
+    settled &= torch.isfinite(best) | ~seg_valid.any(-1)
+    if not bool(settled.all()):
+        bad = (~settled).reshape(-1).nonzero()[:, 0]
+        point_rows = torch.arange(math.prod(points.shape[:-1]), device=bad.device).reshape(points.shape[:-1])
+        seg = rows.broadcast_to(lead).reshape(-1)[bad]
+        full = _segment_distances(points.reshape(-1, 2)[point_rows.broadcast_to(lead).reshape(-1)[bad]],
+                                  a.reshape(-1, S, 2)[seg], unit.reshape(-1, S, 2)[seg], length.reshape(-1, S)[seg],
+                                  seg_valid.reshape(-1, S)[seg])
+        j = j.reshape(-1).clone()
+        j[bad] = full.argmin(dim=-1)
+        j = j.reshape(lead)
+    return torch.where(seg_valid.any(-1), j, 0)
+
+
 def project_to_polyline(
     points: torch.Tensor, polyline: torch.Tensor, valid: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -153,17 +218,15 @@ def project_to_polyline(
     first valid point (negative before it, beyond the polyline's length after the last valid point,
     where the end segments are extended linearly); ``d [...]``: signed lateral offset, highway-env's
     ``dot(delta, [-dir_y, dir_x])``; ``heading [...]``: the polyline's tangent heading there. The
-    projection is onto the nearest point of the polyline. A polyline with fewer than two valid points
-    gives ``s = 0``, ``d = inf``, ``heading = 0``.
+    projection is onto the nearest point of the polyline (its nearest segment: :func:`_nearest_segment`). A
+    polyline with fewer than two valid points gives ``s = 0``, ``d = inf``, ``heading = 0``.
     """
     a, unit, length, start_s, seg_valid, first, last = _segments(polyline, valid)
-    rel = points.unsqueeze(-2) - a  # [..., P-1, 2]
-    t = (rel * unit).sum(-1)
-    cross = unit[..., 0] * rel[..., 1] - unit[..., 1] * rel[..., 0]
-    t_clamped = torch.minimum(t.clamp_min(0.0), length)
-    dist2 = torch.where(seg_valid, (t - t_clamped) ** 2 + cross**2, torch.inf)
-    j = dist2.argmin(dim=-1)  # [...]
-    t_j, cross_j = _take(t, j), _take(cross, j)
+    j = _nearest_segment(points, polyline, valid, a, unit, length, seg_valid)  # [...]
+    ux, uy = _take(unit[..., 0], j), _take(unit[..., 1], j)
+    rel = points - torch.stack([_take(a[..., 0], j), _take(a[..., 1], j)], -1)
+    t_j = (rel * torch.stack([ux, uy], -1)).sum(-1)  # as _segment_distances computes it, to the bit
+    cross_j = ux * rel[..., 1] - uy * rel[..., 0]
     length_j, start_j = _take(length, j), _take(start_s, j)
     # The first / last valid segment extends to infinity on its open side.
     lo = torch.where(j == first, -torch.inf, 0.0)
@@ -172,8 +235,6 @@ def project_to_polyline(
     dist = torch.sqrt((t_j - t_j_clamped) ** 2 + cross_j**2)
     d = torch.where(cross_j >= 0, dist, -dist)
     s = start_j + t_j_clamped
-    ux = _take(unit[..., 0], j)
-    uy = _take(unit[..., 1], j)
     heading = torch.atan2(uy, ux)
     ok = last >= 0
     s = torch.where(ok, s, 0.0)

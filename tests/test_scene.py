@@ -545,3 +545,40 @@ def test_done_and_raw_env_step():
     while not world.done:
         world.step_frame()
     assert world.time == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_block_search_of_the_nearest_segment_is_the_full_search_to_the_bit(dtype, monkeypatch):
+    """``project_to_polyline`` searches the nearest segment in the nearest blocks of segments (their boxes bound the
+    distance), and in full where a bound cannot decide: on straight lanes, arcs, circles' centres (every block as
+    near), random walks, gaps of invalid points and points 1 km from the origin, s, d and heading equal the full
+    search's bit for bit."""
+    import math
+
+    import forsim.scene as scene_module
+
+    torch.manual_seed(0)
+    cases = []
+    for trial in range(12):
+        P, L = int(torch.randint(40, 300, ())), 5
+        t = torch.linspace(0, 1, P, dtype=dtype)
+        if trial % 3 == 0:  # parallel straight lanes 4 m apart
+            poly = torch.stack([t * P - 50, torch.zeros_like(t)], -1).expand(L, P, 2) \
+                + torch.tensor([0.0, 4.0], dtype=dtype) * torch.arange(L, dtype=dtype)[:, None, None]
+        elif trial % 3 == 1:  # arcs up to full circles
+            r = torch.rand(L, 1, dtype=dtype) * 30 + 10
+            angle = t * (torch.rand(L, 1, dtype=dtype) * 2 * math.pi + 0.5)
+            poly = torch.stack([r * torch.cos(angle), r * torch.sin(angle)], -1)
+        else:
+            poly = torch.cumsum(torch.randn(L, P, 2, dtype=dtype), 1)
+        poly = poly + 1000.0 * (trial % 2)
+        valid = torch.ones(L, P, dtype=torch.bool)
+        valid[0, : P // 3], valid[1, P // 2:], valid[2], valid[3, ::7] = False, False, False, False
+        points = poly.reshape(-1, 2)[torch.randint(0, L * P, (150,))] + torch.randn(150, 2, dtype=dtype) * 8
+        centre = torch.zeros(5, 2, dtype=dtype) + 1000.0 * (trial % 2)  # a circle's centre: every block as near
+        cases.append((torch.cat([points, centre])[:, None, :], poly[None], valid[None]))
+    searched = [scene_module.project_to_polyline(*case) for case in cases]
+    monkeypatch.setattr(scene_module, "SEGMENT_BLOCK", 10**6)  # one block: the full search
+    for case, got in zip(cases, searched, strict=True):
+        for x, y in zip(got, scene_module.project_to_polyline(*case), strict=True):
+            assert torch.equal(torch.nan_to_num(x, posinf=9e9), torch.nan_to_num(y, posinf=9e9))
