@@ -150,6 +150,7 @@ def _take(x: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
 SEGMENT_BLOCK = 16
 NEAR_BLOCKS = 2
 BOUND_MARGIN = 1e-2  # [m] far beyond float32's rounding of the bound and of the distance at a few km
+BLOCK_SEARCH_PAIRS = 1024  # (point, polyline) pairs below which the full search is the faster (its fewer torch calls)
 
 
 def _segment_distances(points: torch.Tensor, a: torch.Tensor, unit: torch.Tensor, length: torch.Tensor,
@@ -168,7 +169,8 @@ def _nearest_segment(points: torch.Tensor, polyline: torch.Tensor, valid: torch.
     where none is valid): the argmin of :func:`_segment_distances`, searched block by block (``SEGMENT_BLOCK``)."""
     S, B = seg_valid.shape[-1], SEGMENT_BLOCK
     blocks = math.ceil(S / B)
-    if blocks <= NEAR_BLOCKS + 1:
+    pairs = math.prod(torch.broadcast_shapes(points.shape[:-1], seg_valid.shape[:-1]))
+    if blocks <= NEAR_BLOCKS + 1 or pairs < BLOCK_SEARCH_PAIRS:  # the full search: fewer calls, cheaper when small
         return _segment_distances(points, a, unit, length, seg_valid).argmin(dim=-1)
     # each block's box around its valid points (segment k of block b runs between points bB + k and bB + k + 1):
     # the distance to the box bounds the distance to the block's segments

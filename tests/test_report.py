@@ -158,6 +158,7 @@ def paired_cell(page: str, env: str, label: str, metric: str) -> str:
     return row.strip().strip("|").split("|")[1 + metric_keys().index(metric)].strip()
 
 
+@pytest.mark.slow  # 3-6 s: the whole page with its 11 figures
 def test_the_page_shows_the_sweeps_results(sweep, tmp_path, monkeypatch):
     from forsim import viz
     from forsim.tables import find_runs, stats

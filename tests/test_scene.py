@@ -577,6 +577,7 @@ def test_the_block_search_of_the_nearest_segment_is_the_full_search_to_the_bit(d
         points = poly.reshape(-1, 2)[torch.randint(0, L * P, (150,))] + torch.randn(150, 2, dtype=dtype) * 8
         centre = torch.zeros(5, 2, dtype=dtype) + 1000.0 * (trial % 2)  # a circle's centre: every block as near
         cases.append((torch.cat([points, centre])[:, None, :], poly[None], valid[None]))
+    monkeypatch.setattr(scene_module, "BLOCK_SEARCH_PAIRS", 0)  # the block search even for these few pairs
     searched = [scene_module.project_to_polyline(*case) for case in cases]
     monkeypatch.setattr(scene_module, "SEGMENT_BLOCK", 10**6)  # one block: the full search
     for case, got in zip(cases, searched, strict=True):

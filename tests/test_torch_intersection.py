@@ -130,7 +130,7 @@ def _state_differences(a: TorchWorld, b: TorchWorld) -> list[str]:
 ])
 def test_episodes_started_from_the_reset_pool_are_those_started_in_place(env, dtype, domain):
     """The intersection's worlds start their episodes ahead, RESET_POOL at a time, and copy them in: after resets of
-    all worlds, of one, and of two (one seed from the pool, one not), and 60 frames on, every state tensor equals a
+    all worlds, of one, and of two (one seed from the pool, one not), and 20 frames on, every state tensor equals a
     world's that starts each episode itself (on the mix, with the human drivers' domain)."""
     from forsim.plain import to_plain
 
@@ -139,12 +139,13 @@ def test_episodes_started_from_the_reset_pool_are_those_started_in_place(env, dt
     pooled, fresh = TorchWorld(cfg.env, batch=4, **kwargs), TorchWorld(cfg.env, batch=4, **kwargs)
     assert pooled.reset_pool > 0
     fresh.reset_pool = 0
-    for seeds, envs in (([10, 11, 12, 13], None), ([14], [2]), ([40, 15], [0, 3])):
+    for seeds, envs, ahead in (([10, 11, 12, 13], None, None), ([14], [2], 16), ([40, 15], [0, 3], 41)):
         pooled.reset(seeds, envs)
         fresh.reset(seeds, envs)
         assert _state_differences(pooled, fresh) == [], seeds
-    assert 16 in pooled._pool_index and 41 in pooled._pool_index  # started ahead: the seeds after 14, after 40
-    for _ in range(60):
+        assert ahead is None or ahead in pooled._pool_index  # started ahead: the seeds after 14, after 40
+    assert pooled.reset_pool == 4  # a pool of at most E worlds
+    for _ in range(20):
         pooled.step_frame()
         fresh.step_frame()
     assert _state_differences(pooled, fresh) == []

@@ -866,7 +866,8 @@ class TorchWorld:
             if self.driver_spec else None
         # Episodes started ahead (reset_pool): the intersection's reset simulates 3 s on the worlds it starts, a
         # cost per call rather than per world, so its episodes are started RESET_POOL at a time and copied in
-        self.reset_pool = RESET_POOL if any(k.name == "intersection" for k in self.kinds) else 0
+        # (at most E of them: a few worlds play few episodes, and warming up 32 for each would cost more than it saves)
+        self.reset_pool = min(RESET_POOL, self.E) if any(k.name == "intersection" for k in self.kinds) else 0
         self._pool: TorchWorld | None = None
         self._pool_index: dict[int, int] = {}
 
