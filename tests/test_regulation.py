@@ -286,6 +286,7 @@ def test_regulation_is_highway_envs_on_junction_states():
           f"yielders, {counts['unfrozen']} unfrozen; batched torch {torch_s:.2f} s, all {total_s:.1f} s")
 
 
+@pytest.mark.slow  # states(): 1,000 junction states in highway-env (6 s), which the slow tier builds anyway
 def test_enforce_road_rules_on_some_worlds_is_the_full_batch_there():
     """A batch whose worlds are partly due gives, in those worlds, what the all-due batch gives."""
     roads, _ = states()
@@ -300,6 +301,7 @@ def test_enforce_road_rules_on_some_worlds_is_the_full_batch_there():
     assert torch.equal(none[0], traffic.target_speed) and torch.equal(none[1], yielding)
 
 
+@pytest.mark.slow  # states(), as above
 @pytest.mark.parametrize("dtype", [torch.float32])
 def test_float32_runs(dtype):
     """A float32 world runs the same functions (its verdicts may differ from float64's at the boundaries)."""
