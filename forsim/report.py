@@ -853,16 +853,20 @@ def sweep_commands(folder: Path, runs) -> tuple[list[str], list[str]]:
     return commands, notes
 
 
+def _code_md(version: str) -> str:
+    """A :func:`forsim.provenance.code_version` line with its commit as Markdown code."""
+    commit, _, rest = version.partition(" ")
+    return version if commit == "unknown" else f"`{commit}` {rest}".rstrip()
+
+
 def git_commit() -> str:
-    """The code at report time (:func:`forsim.provenance.code_version`), as Markdown."""
-    version = code_version(REPO)
-    return f"`{version.split()[0]}`" + version[len(version.split()[0]):] if not version.startswith("unknown") \
-        else version
+    """The code at report time, as Markdown."""
+    return _code_md(code_version(REPO))
 
 
 def _code_lines(codes: dict[str, list[str]], runs: int) -> list[str]:
     """The runs' commits from their ``run.log`` code lines, and the code at report time for the others."""
-    lines = [f"- `{code.split()[0]}`{code[len(code.split()[0]):]}: {len(names)} run(s), e.g. {names[0]}"
+    lines = [f"- {_code_md(code)}: {len(names)} run(s), e.g. {names[0]}"
              for code, names in sorted(codes.items(), key=lambda kv: -len(kv[1]))]
     recorded = sum(len(v) for v in codes.values())
     if recorded < runs:

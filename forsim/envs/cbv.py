@@ -67,7 +67,12 @@ def eligible(rel: torch.Tensor, ref_yaw: torch.Tensor, available: torch.Tensor, 
              lane_width: float = 4.0) -> torch.Tensor:
     """``[..., N]`` bool: may become a CBV by the lane rule (available, within ``radius`` [m], ahead in the AV's
     lane or in an adjacent lane). ``rel [..., N, 2]`` vehicle minus AV [m], ``ref_yaw [...]`` [rad]."""
-    lon, lat = lane_frame(rel, ref_yaw)
+    return _lane_rule(*lane_frame(rel, ref_yaw), available, radius, lane_width)
+
+
+def _lane_rule(lon: torch.Tensor, lat: torch.Tensor, available: torch.Tensor, radius: float,
+               lane_width: float) -> torch.Tensor:
+    """:func:`eligible` from the offsets in the AV's lane frame."""
     same, adjacent = lane_relation(lon, lat, lane_width)
     return available & (torch.hypot(lon, lat) <= radius) & ((same & (lon > 0)) | adjacent)
 
@@ -153,11 +158,11 @@ class CBVSelector:
         read in the worlds ``routes [E]`` (default all; ``env=mix``: the junctions). Returns ``slots``."""
         E, N = available.shape
         rel, rel_vel = xy - xy[:, :1], vel - vel[:, :1]
-        ok = eligible(rel, ref_yaw, available, self.radius, self.lane_width)
+        lon, lat = lane_frame(rel, ref_yaw)
+        ok = _lane_rule(lon, lat, available, self.radius, self.lane_width)
         d_ca, t_ca = closest_approach(rel, rel_vel, self.horizon)
         if paths is not None:  # the junction rule: routes that meet, not from behind in the AV's lane
             along = (torch.ones(E, dtype=torch.bool, device=ok.device) if routes is None else routes)[:, None]
-            lon, lat = lane_frame(rel, ref_yaw)
             same, _ = lane_relation(lon, lat, self.lane_width)
             near = torch.hypot(lon, lat) <= self.radius
             ok |= along & available & near & ~(same & (lon <= 0)) & path_conflict(paths[:, 0], paths)

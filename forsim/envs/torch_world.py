@@ -866,12 +866,21 @@ class TorchWorld:
             if self.driver_spec else None
         # Episodes started ahead (reset_pool): the intersection's reset simulates 3 s on the worlds it starts, a
         # cost per call rather than per world, so its episodes are started RESET_POOL at a time and copied in
-        # (at most E of them: a few worlds play few episodes, and warming up 32 for each would cost more than it saves)
-        self.reset_pool = min(RESET_POOL, self.E) if any(k.name == "intersection" for k in self.kinds) else 0
+        self._pool_limit = RESET_POOL if any(k.name == "intersection" for k in self.kinds) else 0
         self._pool: TorchWorld | None = None
         self._pool_index: dict[int, int] = {}
 
     # --- episodes ---------------------------------------------------------------------------------------
+
+    @property
+    def reset_pool(self) -> int:
+        """Worlds a reset pool holds (0: none): ``RESET_POOL`` with the intersection, at most E (a few worlds play
+        few episodes, and warming up 32 for each would cost more than it saves), of this world's E, a clone's own."""
+        return min(self._pool_limit, self.E)
+
+    @reset_pool.setter
+    def reset_pool(self, limit: int) -> None:
+        self._pool_limit = int(limit)
 
     def reset(self, seeds: Sequence[int], envs: Sequence[int] | torch.Tensor | None = None) -> None:
         """Start new episodes in worlds ``envs`` (default: all, in order) with highway-env seeds ``seeds``.

@@ -18,11 +18,10 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from forsim.envs.cbv import FREE
 from forsim.plain import to_plain
 from forsim.scene import Scene
 from forsim.sim.traffic import DRIVER_FIELDS, Traffic
-
-FREE = -1  # an empty CBV slot (forsim.envs.cbv)
 
 
 class Worlds(Protocol):
