@@ -379,6 +379,31 @@ def _value(value: float, low: float, high: float, digits: int = 2, sign: str = "
     return text
 
 
+def _fidelity_setting(csv: Path) -> str:
+    """What the bench measured on, from the ``config.yaml`` it writes beside ``fidelity.csv`` ("" where none)."""
+    config = csv.parent / "config.yaml"
+    if not config.is_file():
+        return ""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(config)
+    get = lambda key: OmegaConf.select(cfg, key, default="?")  # noqa: E731
+    return (f"Measured on `env={get('env.name')} world={get('world.name')} budget={get('budget.name')} "
+            f"seed={get('seed')}`, decisions every {get('env.decision_period')} s, re-plans every "
+            f"{get('rollout.replan_period')} s (`{config}`), with that config's cached pre-trained models: the "
+            "sweeps' own where they share its config.")
+
+
+def _fidelity_rows(summary, measures, label=_pair_label) -> list[str]:
+    rows = []
+    for pair, part in summary.groupby("pair", sort=False):
+        by = part.set_index(["stage", "measure"])
+        rows.append("| " + " | ".join([label(pair)] + [
+            _value(*by.loc[(s, m), ["value", "low", "high"]]) if (s, m) in by.index else "—"
+            for s, m in measures]) + " |")
+    return rows
+
+
 def fidelity_section(sources: Sequence[Path], figures: Path, out: Path, made: list[Path]) -> str:
     lines = ["## Fidelity of the virtual worlds", ""]
     if not sources:
@@ -386,42 +411,54 @@ def fidelity_section(sources: Sequence[Path], figures: Path, out: Path, made: li
             "No fidelity result given. `python -m forsim.bench fidelity --out outputs/fidelity/<name> [budget=small "
             "env=mix world=torch ...]` measures every (rollout, others) pair's virtual futures against the real ones "
             "and writes `fidelity.csv`; pass its folder with `--fidelity outputs/fidelity/<name>`."])
-    from forsim.bench.fidelity import FIGURE, HEADLINE, plot
+    from forsim.bench.fidelity import FIGURE, HEADLINE, per_scenario_labels, plot
+    from forsim.fidelity import WHOLE
 
     for k, csv in enumerate(sources):
-        summary = pd.read_csv(csv)
+        every = pd.read_csv(csv)
+        if "scenario" not in every:  # a CSV of the bench before it measured each scenario
+            every = every.assign(scenario=WHOLE)
+        summary, scenarios = every[every.scenario == WHOLE], every[every.scenario != WHOLE]
         name = csv.parent.name if csv.name == "fidelity.csv" else csv.stem
         lines += [f"### {name} (`{csv}`)", ""]
+        setting = _fidelity_setting(csv)
+        if setting:
+            lines += [setting, ""]
         measures = [(s, m) for s, m in HEADLINE if not summary[(summary.stage == s) & (summary.measure == m)].empty]
         units = {s: int(summary[summary.stage == s].units.iloc[0]) for s in ("A", "B") if (summary.stage == s).any()
                  and "units" in summary}
         head = ["pair", *[f"{s}: {m}" for s, m in measures]]
         lines += ["| " + " | ".join(head) + " |", "|:--|" + "--:|" * len(measures)]
-        for pair, part in summary.groupby("pair", sort=False):
-            by = part.set_index(["stage", "measure"])
-            lines.append("| " + " | ".join([_pair_label(pair)] + [
-                _value(*by.loc[(s, m), ["value", "low", "high"]]) if (s, m) in by.index else "—"
-                for s, m in measures]) + " |")
+        lines += _fidelity_rows(summary, measures)
         lines += ["", "Value [95 % bootstrap interval]; Stage A: the executed candidate's virtual rollout against the "
                   "real future" + (f" ({units['A']} (state, CBV) rows)" if "A" in units else "")
                   + "; Stage B: every candidate's virtual return against its real Q^pi"
-                  + (f" ({units['B']} states)" if "B" in units else "") + " (`forsim.fidelity`). The CSV records "
-                  "no config: what it was measured on (env, world, budget, decision period) is only as its folder's "
-                  "name and the command that made it say."]
+                  + (f" ({units['B']} states)" if "B" in units else "") + " (`forsim.fidelity`)."
+                  + ("" if setting else " No `config.yaml` beside the CSV: what it was measured on (env, world, "
+                     "budget, decision period) is only as its folder's name and the command that made it say.")]
+        if len(scenarios):
+            lines += ["", "Each scenario's units alone (the same states and models; `scenario` in `fidelity.csv`):",
+                      "", "| scenario: pair | " + " | ".join(head[1:]) + " |", "|:--|" + "--:|" * len(measures)]
+            lines += _fidelity_rows(per_scenario_labels(scenarios), measures, label=str)
         diffs = csv.parent / "fidelity_differences.csv"
         if diffs.is_file():
             d = pd.read_csv(diffs)
+            if "scenario" not in d:
+                d = d.assign(scenario=WHOLE)
             if len(d):
-                lines += ["", "| a − b | measure | difference [95 % interval] |", "|:--|:--|--:|"]
+                lines += ["", "| units | a − b | measure | difference [95 % interval] |", "|:--|:--|:--|--:|"]
                 for r in d.itertuples():
                     star = "*" if str(r.excludes_zero) == "True" else ""
-                    lines.append(f"| {_pair_label(r.a)} − {_pair_label(r.b)} | {r.stage}: {r.measure} | "
+                    lines.append(f"| {r.scenario} | {_pair_label(r.a)} − {_pair_label(r.b)} | {r.stage}: {r.measure} | "
                                  f"{_value(r.value, r.low, r.high, 3, '+')}{star} |")
-                lines += ["", "Paired over the same units (`fidelity_differences.csv`); *: the interval excludes 0."]
-        if any(not summary[(summary.stage == s) & (summary.measure == m)].empty for s, m, _ in FIGURE):
-            png = figures / f"fidelity{'' if k == 0 else f'_{k}'}_{_file_name(name)}.png"
-            made.append(plot(summary, png))
-            lines += ["", f"![fidelity per pair: {name}]({_rel(png, out)})"]
+                lines += ["", "Paired over the same units (`fidelity_differences.csv`; `all`: every unit, else one "
+                          "scenario's); *: the interval excludes 0."]
+        drawn = [(summary, ""), (per_scenario_labels(scenarios) if len(scenarios) else scenarios, "_scenarios")]
+        for table, tag in drawn:
+            if any(not table[(table.stage == s) & (table.measure == m)].empty for s, m, _ in FIGURE):
+                png = figures / f"fidelity{'' if k == 0 else f'_{k}'}_{_file_name(name)}{tag}.png"
+                made.append(plot(table, png))
+                lines += ["", f"![fidelity per {'scenario and ' if tag else ''}pair: {name}]({_rel(png, out)})"]
         lines.append("")
     return "\n".join(lines)
 

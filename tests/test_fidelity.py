@@ -147,6 +147,42 @@ def test_stage_b_parts_and_paired_differences():
     assert "no unit" in estimate(same, MEASURES["B"]["recall"]).reason
 
 
+def test_each_scenario_is_measured_on_its_own_units_and_paired_within_them():
+    """On env=mix every unit names its episode's scenario: a scenario's summary is the measure over its units alone,
+    and the bench's paired differences pair the same units of both pairs within it."""
+    from forsim.bench.fidelity import differences
+    from forsim.fidelity import WHOLE, FidelityResult, scenario_parts, summary
+
+    # Six (state, CBV) rows: the roundabout's 3 with ADE 1, 2, 3 m (pair a) and 2, 4, 6 m (pair b); the highway's
+    # 3 with 10 m (a) and 10 m (b).
+    def rows(ade):
+        return pd.DataFrame(dict(cbv_ade=ade, has_future=1.0, hit=0.0, real=0.0, virtual=0.0, others_err=0.0,
+                                 others_n=1.0, scenario=["roundabout"] * 3 + ["highway"] * 3))
+
+    parts = {"A": {"trajectory_tracking+constant_action": rows([2.0, 4.0, 6.0, 10.0, 10.0, 10.0]),
+                   "aligned+stepwise": rows([1.0, 2.0, 3.0, 10.0, 10.0, 10.0])}, "B": {}}
+    ade = lambda table, pair: float(table[(table.pair == pair) & (table.measure == "cbv_ade")].value.iloc[0])  # noqa: E731
+    result = FidelityResult(parts, summary(parts["A"], "A", ["cbv_ade"]),
+                            dict(scenarios=["highway", "roundabout"]))
+    assert ade(result.summary, "aligned+stepwise") == pytest.approx(36 / 6)
+    by = result.by_scenario()
+    assert list(dict.fromkeys(by.scenario)) == ["highway", "roundabout"]
+    assert ade(by[by.scenario == "roundabout"], "aligned+stepwise") == pytest.approx(2.0)
+    assert ade(by[by.scenario == "roundabout"], "trajectory_tracking+constant_action") == pytest.approx(4.0)
+    assert ade(by[by.scenario == "highway"], "aligned+stepwise") == pytest.approx(10.0)
+    assert len(scenario_parts(parts["A"], WHOLE)["aligned+stepwise"]) == 6
+
+    pairs = {"trajectory_tracking+constant_action": ("trajectory_tracking", "constant_action"),
+             "aligned+stepwise": ("aligned", "stepwise")}
+    diff = differences(result, pairs, "roundabout").set_index(["stage", "measure"]).loc[("A", "cbv_ade")]
+    assert diff.scenario == "roundabout" and diff.value == pytest.approx(-2.0)
+    assert diff.low <= -1.0 and diff.high >= -3.0 and diff.low < diff.high  # paired: 1-2, 2-4, 3-6 resampled
+    flat = differences(result, pairs, "highway").set_index(["stage", "measure"]).loc[("A", "cbv_ade")]
+    assert flat.value == pytest.approx(0.0) and flat.low == pytest.approx(0.0) == flat.high
+    one = FidelityResult(parts, result.summary, dict(scenarios=["highway"]))
+    assert one.by_scenario().empty  # one scenario: the whole is its table
+
+
 def test_an_interval_covers_the_value_and_resamples_the_units():
     rng = np.random.default_rng(0)
     parts = pd.DataFrame({"x": rng.normal(1.0, 1.0, 400), "one": np.ones(400)})
@@ -232,6 +268,21 @@ def test_the_bench_prints_both_stages_and_writes_its_files(tmp_path, cache_dir):
     assert highway_env.returncode == 0, highway_env.stderr[-3000:]
     assert "Stage B needs world=torch" in highway_env.stdout and "Stage A" in highway_env.stdout
     assert set(pd.read_csv(tmp_path / "he" / "fidelity.csv").stage) == {"A"}
+    assert set(table.scenario) == {"all"} and not (tmp_path / "fidelity_scenarios.png").exists()  # one scenario
+    assert "decision_period" in (tmp_path / "config.yaml").read_text()
+    mix = subprocess.run(cmd[:-4] + ["--episodes", "8", "--out", str(tmp_path / "mix"), "budget=tiny", "env=mix",
+                                     f"cache_dir={cache_dir}"], capture_output=True, text=True, timeout=900)
+    assert mix.returncode == 0, mix.stderr[-3000:]
+    by = pd.read_csv(tmp_path / "mix" / "fidelity.csv")
+    scenarios = set(by.scenario) - {"all"}
+    assert len(scenarios) >= 2 and scenarios <= {"highway", "merge", "roundabout", "intersection"}
+    for name in scenarios:  # each scenario's units are a part of the whole's
+        assert f"=== scenario {name} alone ===" in mix.stdout
+        own, whole = (by[(by.scenario == s) & (by.stage == "A") & (by.measure == "cbv_ade")].units.iloc[0]
+                      for s in (name, "all"))
+        assert 0 < own < whole
+    assert set(pd.read_csv(tmp_path / "mix" / "fidelity_differences.csv").scenario) >= {"all"}
+    assert (tmp_path / "mix" / "fidelity_scenarios.png").stat().st_size > 0
     bad = subprocess.run([sys.executable, "-m", "forsim.bench", "fidelity", "--pairs", "aligned+nothing"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "unknown ['aligned+nothing']" in bad.stderr

@@ -183,9 +183,13 @@ def test_the_page_shows_the_sweeps_results(sweep, tmp_path, monkeypatch):
     fidelity = tmp_path / "fidelity"
     fidelity.mkdir()
     pairs = (("trajectory_tracking+constant_action", 0.8), ("aligned+stepwise", 0.9))
-    pd.DataFrame([{"pair": p, "stage": s, "measure": m, "value": v, "low": v - 0.05, "high": v + 0.05, "units": 40,
-                   "reason": ""} for p, base in pairs for s, m, v in (("B", "rho", base), ("A", "recall", base - 0.1))]
-                 ).to_csv(fidelity / "fidelity.csv", index=False)
+    pd.DataFrame([{"scenario": scenario, "pair": p, "stage": s, "measure": m, "value": v - shift,
+                   "low": v - shift - 0.05, "high": v - shift + 0.05, "units": units, "reason": ""}
+                  for scenario, shift, units in (("all", 0.0, 40), ("roundabout", 0.2, 10)) for p, base in pairs
+                  for s, m, v in (("B", "rho", base), ("A", "recall", base - 0.1))]).to_csv(fidelity / "fidelity.csv",
+                                                                                          index=False)
+    (fidelity / "config.yaml").write_text("seed: 0\nenv: {name: mix, decision_period: 0.5}\nworld: {name: torch}\n"
+                                          "budget: {name: small}\nrollout: {replan_period: 0.5}\n")
     out = tmp_path / "site"
     assert main([str(sweep), "--out", str(out), "--fidelity", str(fidelity)]) == 0
     page = (out / "results.md").read_text()
@@ -233,6 +237,8 @@ def test_the_page_shows_the_sweeps_results(sweep, tmp_path, monkeypatch):
 
     # The fidelity table, the differences from the paper's setting (the runs' settings), the provenance.
     assert "| trajectory_tracking+constant_action (RIFT) | 0.80 [0.75, 0.85] | 0.70 [0.65, 0.75] |" in page
+    assert "| roundabout: aligned+stepwise (ForSim) | 0.70 [0.65, 0.75] | 0.60 [0.55, 0.65] |" in page
+    assert "Measured on `env=mix world=torch budget=small seed=0`, decisions every 0.5 s" in page
     assert "`env.decision_period` = 0.5 s" in page and "weights highway 1.0, roundabout 1.0" in page
     assert "The 0.1 s cadence" in page and "no run of the row \"Pluto, matched logs\"" in page
     assert f"`python -m forsim.run -m sweep=main hydra.sweep.dir={sweep}`" in page
@@ -247,7 +253,8 @@ def test_the_page_shows_the_sweeps_results(sweep, tmp_path, monkeypatch):
     # The figures: one per table, the rows with a result only; the curves; the fidelity chart.
     bars = {f"bars_table_I_mix{s}_torch_small.png" for s in ("", "_highway", "_roundabout")}
     written = {p.name for p in (out / "figures").iterdir()}
-    assert written == bars | {"training_curves_rift_forsim.png", "fidelity_fidelity.png"}
+    assert written == bars | {"training_curves_rift_forsim.png", "fidelity_fidelity.png",
+                              "fidelity_fidelity_scenarios.png"}
     for name in bars:
         assert drawn[name] == list(LABELS.values()), name  # not GRPO (no result), not PPO (no run)
         assert f"](figures/{name})" in page

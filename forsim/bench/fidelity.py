@@ -9,8 +9,11 @@ copied cheaply).
 Printed: one table per stage, one row per pair, every figure with its 95 % bootstrap interval over the units (Stage
 A: (state, CBV) rows; Stage B: states); then the answers: which pair is most faithful to Q^pi (the highest rho,
 and its paired difference to the next), and ForSim's pair minus RIFT's on the headline measures, with paired
-intervals. Written to ``--out``: ``fidelity.csv`` (every measure of every pair), ``fidelity_differences.csv``
-(ForSim - RIFT, best - next) and ``fidelity.png`` (rho, recall and sign agreement per pair, with interval bars).
+intervals. On ``env=mix``, the same again for each scenario's units alone (the same states and models). Written to
+``--out``: ``fidelity.csv`` (every measure of every pair; ``scenario`` ``all`` over every unit, else one scenario's),
+``fidelity_differences.csv`` (ForSim - RIFT, best - next; the same ``scenario`` column), ``fidelity.png`` (rho,
+recall and sign agreement per pair, with interval bars), ``fidelity_scenarios.png`` (the same per scenario, on
+``env=mix``) and ``config.yaml`` (the composed config the bench measured on: env, world, budget, periods, seed).
 """
 
 from __future__ import annotations
@@ -93,29 +96,49 @@ def print_table(summary, stage: str, measures, title: str = "") -> None:
     print(frame.to_string())
 
 
-def differences(result, pairs: dict[str, tuple[str, str]]):
-    """ForSim's pair minus RIFT's on the headline measures, and the highest-rho pair minus the next: a DataFrame."""
+def differences(result, pairs: dict[str, tuple[str, str]], scenario: str = "all"):
+    """ForSim's pair minus RIFT's on the headline measures, and the highest-rho pair minus the next, over the units
+    of ``scenario`` (``all``: every unit): a DataFrame, ``scenario`` its first column."""
     import pandas as pd
 
-    from forsim.fidelity import MEASURES, difference
+    from forsim.fidelity import MEASURES, WHOLE, difference, scenario_parts
+
+    table = result.summary if scenario == WHOLE else result.by_scenario().query("scenario == @scenario")
+    parts = {stage: scenario_parts(result.parts[stage], scenario) for stage in ("A", "B")}
+    out = []
+    for a, b, stage, m in comparisons(table, pairs):
+        if a not in parts[stage] or b not in parts[stage] or not len(parts[stage][a]):
+            continue
+        e = difference(parts[stage][a], parts[stage][b], MEASURES[stage][m])
+        out.append(dict(scenario=scenario, a=a, b=b, stage=stage, measure=m, value=e.value, low=e.low, high=e.high,
+                        excludes_zero=e.has_interval and e.excludes_zero, reason=e.reason))
+    return pd.DataFrame(out, columns=["scenario", "a", "b", "stage", "measure", "value", "low", "high",
+                                      "excludes_zero", "reason"])
+
+
+def comparisons(table, pairs) -> list[tuple[str, str, str, str]]:
+    """``(a, b, stage, measure)``: ForSim's pair minus RIFT's on each ``HEADLINE`` measure, and the pair of the
+    highest rho in ``table`` (a summary) minus the next."""
     from forsim.rows import FORSIM_SIM, RIFT_SIM
 
-    out = []
     rift, forsim = "+".join(RIFT_SIM), "+".join(FORSIM_SIM)
-    comparisons = []
-    if rift in pairs and forsim in pairs:
-        comparisons += [(forsim, rift, stage, m) for stage, m in HEADLINE]
-    rho = result.summary[(result.summary.stage == "B") & (result.summary.measure == "rho")].sort_values(
-        "value", ascending=False)
-    if len(rho) >= 2 and (rho.pair.iloc[0], rho.pair.iloc[1], "B", "rho") not in comparisons:
-        comparisons.append((rho.pair.iloc[0], rho.pair.iloc[1], "B", "rho"))
-    for a, b, stage, m in comparisons:
-        if a not in result.parts[stage] or b not in result.parts[stage]:
-            continue
-        e = difference(result.parts[stage][a], result.parts[stage][b], MEASURES[stage][m])
-        out.append(dict(a=a, b=b, stage=stage, measure=m, value=e.value, low=e.low, high=e.high,
-                        excludes_zero=e.has_interval and e.excludes_zero, reason=e.reason))
-    return pd.DataFrame(out)
+    out = [(forsim, rift, stage, m) for stage, m in HEADLINE] if rift in pairs and forsim in pairs else []
+    rho = table[(table.stage == "B") & (table.measure == "rho")].sort_values("value", ascending=False)
+    if len(rho) >= 2 and (rho.pair.iloc[0], rho.pair.iloc[1], "B", "rho") not in out:
+        out.append((rho.pair.iloc[0], rho.pair.iloc[1], "B", "rho"))
+    return out
+
+
+def print_differences(diffs) -> None:
+    for d in diffs.itertuples():
+        star = " *" if d.excludes_zero else ""
+        print(f"  {d.stage}/{d.measure}: {_label(d.a)} - {_label(d.b)} = {_cell(d.value, d.low, d.high, 3)}{star}")
+
+
+def per_scenario_labels(table):
+    """``table`` (:meth:`FidelityResult.by_scenario`) with each ``pair`` labelled ``scenario: pair``, for
+    :func:`plot`'s one row per (scenario, pair)."""
+    return table.assign(pair=table.scenario + ": " + table.pair.map(_label))
 
 
 def plot(summary, path: Path) -> Path:
@@ -157,7 +180,10 @@ def plot(summary, path: Path) -> Path:
 
 
 def run(args: argparse.Namespace) -> None:
-    from forsim.fidelity import measure
+    import pandas as pd
+    from omegaconf import OmegaConf
+
+    from forsim.fidelity import WHOLE, measure
     from forsim.pretrain import load_or_pretrain
 
     set_threads(args.threads)
@@ -194,18 +220,28 @@ def run(args: argparse.Namespace) -> None:
     diffs = differences(result, pairs)
     if len(diffs):
         print("\nPaired differences (a - b, 95 % interval; * the interval excludes 0):")
-        for d in diffs.itertuples():
-            star = " *" if d.excludes_zero else ""
-            print(f"  {d.stage}/{d.measure}: {_label(d.a)} - {_label(d.b)} = "
-                  f"{_cell(d.value, d.low, d.high, 3)}{star}")
+        print_differences(diffs)
+    scenarios = result.by_scenario()
+    for name in result.scenarios if len(scenarios) else []:
+        own = scenarios[scenarios.scenario == name].drop(columns="scenario")
+        print(f"\n=== scenario {name} alone ===")
+        print_table(own, "A", TABLE_A)
+        print_table(own, "B", TABLE_B)
+        more = differences(result, pairs, name)
+        print_differences(more)
+        diffs = pd.concat([diffs, more], ignore_index=True)
     rho = result.summary[(result.summary.stage == "B") & (result.summary.measure == "rho")]
     if len(rho):
         best = rho.sort_values("value", ascending=False).iloc[0]
         print(f"\nmost faithful to Q^pi (highest rho): {_label(best.pair)}, "
               f"rho = {_cell(best.value, best.low, best.high)}")
     out.mkdir(parents=True, exist_ok=True)
-    result.summary.to_csv(out / "fidelity.csv", index=False)
+    pd.concat([result.summary.assign(scenario=WHOLE)[scenarios.columns], scenarios], ignore_index=True).to_csv(
+        out / "fidelity.csv", index=False)
     diffs.to_csv(out / "fidelity_differences.csv", index=False)
-    figure = plot(result.summary, out / "fidelity.png")
-    print(f"\nwrote {out / 'fidelity.csv'}, {out / 'fidelity_differences.csv'}, {figure}; "
-          f"{time.perf_counter() - t0:.0f} s in all")
+    OmegaConf.save(cfg, out / "config.yaml", resolve=True)
+    figures = [plot(result.summary, out / "fidelity.png")]
+    if len(scenarios):
+        figures.append(plot(per_scenario_labels(scenarios), out / "fidelity_scenarios.png"))
+    print(f"\nwrote {out / 'fidelity.csv'}, {out / 'fidelity_differences.csv'}, {out / 'config.yaml'}, "
+          f"{', '.join(map(str, figures))}; {time.perf_counter() - t0:.0f} s in all")

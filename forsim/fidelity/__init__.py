@@ -16,6 +16,9 @@ evaluation seed):
   virtual returns with Q^pi within each group, collision recall and precision per candidate, and the share of
   candidates whose virtual advantage has the real advantage's sign (:data:`measures.STAGE_B`).
 
+Every unit carries its episode's ``scenario`` (``env=mix`` draws one per episode seed, :mod:`forsim.envs.mix`), so
+each scenario's units are measured alone too (:meth:`FidelityResult.by_scenario`), on the same states and models.
+
 ``python -m forsim.bench fidelity`` prints and saves both (:mod:`forsim.bench.fidelity`); fine-tuning logs Stage
 A of each iteration's collected rows (``fidelity/*`` scalars, :func:`stage_a_scalars`).
 """
@@ -58,12 +61,13 @@ from forsim.scene import Scene
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MEASURES", "REAL_MODES", "STAGE_A", "STAGE_B", "FidelityResult", "Window", "fidelity_seeds", "measure",
-           "pair_config", "stage_a_scalars", "difference"]
+__all__ = ["MEASURES", "REAL_MODES", "STAGE_A", "STAGE_B", "WHOLE", "FidelityResult", "Window", "fidelity_seeds",
+           "measure", "pair_config", "stage_a_scalars", "difference", "scenario_parts"]
 
 # The bench's episodes: probe-range seeds from this index on (the probe set, forsim.probe, takes the first ones).
 FIDELITY_SEED_INDEX = 50_000
 SNAPSHOTS = 4  # Stage B's states are drawn at this many decision steps, spread over the episodes
+WHOLE = "all"  # the ``scenario`` of a summary row over every unit (each scenario's own rows name it)
 
 
 def fidelity_seeds(seed: int, episodes: int) -> list[int]:
@@ -75,12 +79,41 @@ def fidelity_seeds(seed: int, episodes: int) -> list[int]:
 
 @dataclass
 class FidelityResult:
-    """Each pair's per-unit parts per stage (``parts[stage][pair]``), their summary (:func:`measures.summary`), and
-    what was measured on (``info``: rows, states, seconds)."""
+    """Each pair's per-unit parts per stage (``parts[stage][pair]``, a ``scenario`` column naming each unit's
+    episode's), their summary over every unit (:func:`measures.summary`), and what was measured on (``info``: rows,
+    states, seconds, ``scenarios``: the scenarios the units come from, sorted as the tables sort them)."""
 
     parts: dict[str, dict[str, pd.DataFrame]]
     summary: pd.DataFrame
     info: dict = field(default_factory=dict)
+
+    @property
+    def scenarios(self) -> list[str]:
+        return list(self.info.get("scenarios", []))
+
+    def by_scenario(self) -> pd.DataFrame:
+        """The summary of each scenario's units alone, ``scenario`` its first column, where the units come from more
+        than one scenario (``env=mix``); else empty. Rows and intervals as :attr:`summary`'s."""
+        if len(self.scenarios) < 2:
+            return pd.DataFrame(columns=["scenario", *self.summary.columns])
+        tables = []
+        for name in self.scenarios:
+            for stage in ("A", "B"):
+                own = scenario_parts(self.parts[stage], name)
+                measures = set(self.summary.measure[self.summary.stage == stage])
+                if own and measures and all(len(f) for f in own.values()):
+                    tables.append(summary(own, stage, measures).assign(scenario=name))
+        if not tables:
+            return pd.DataFrame(columns=["scenario", *self.summary.columns])
+        return pd.concat(tables, ignore_index=True)[["scenario", *self.summary.columns]]
+
+
+def scenario_parts(parts: Mapping[str, pd.DataFrame], scenario: str) -> dict[str, pd.DataFrame]:
+    """Each pair's units of ``scenario`` alone (all of them for :data:`WHOLE`), the same units for every pair, so
+    paired differences stay paired."""
+    if scenario == WHOLE:
+        return dict(parts)
+    return {pair: frame[frame["scenario"] == scenario].reset_index(drop=True) for pair, frame in parts.items()}
 
 
 @dataclass
@@ -90,6 +123,7 @@ class _StageB:
 
     batched: bool = True
     scene: list = field(default_factory=list)
+    world: list = field(default_factory=list)
     center: list = field(default_factory=list)
     candidates: list = field(default_factory=list)
     real: list = field(default_factory=list)
@@ -100,6 +134,7 @@ class _StageB:
 
         self.real.append(counterfactuals(env, td, worlds, slots, policy, aligned, reward, horizon, policy.cfg_model))
         self.scene.append(scene_of(td)[worlds])
+        self.world.append(worlds)
         self.center.append(td[GROUP, "agent_index"][worlds, slots])
         self.candidates.append(td[GROUP, "candidates"][worlds, slots])
 
@@ -139,7 +174,7 @@ def measure(overrides: Sequence[str], planner, predictor, pairs: Mapping[str, tu
     cfg = compose(list(overrides))
     reward = instantiate(cfg.reward)
     aligned = instantiate(pair_config(overrides, "aligned", cfg.others.name).rollout)
-    batch, stage_b, frames = _closed_loop(cfg, planner, reward, aligned, episodes, states, steps)  # 1.
+    batch, stage_b, frames, scenarios = _closed_loop(cfg, planner, reward, aligned, episodes, states, steps)  # 1.
     t_play = time.perf_counter() - t0
     rows, scene, real_a = _stage_a_real(cfg, batch, frames, reward)  # 2.
     b_inputs = stage_b.stacked() if stage_b.real else None
@@ -147,25 +182,29 @@ def measure(overrides: Sequence[str], planner, predictor, pairs: Mapping[str, tu
     for label, (center_name, others_name) in pairs.items():  # 3. each pair's virtual futures against the real ones
         t1 = time.perf_counter()
         sim = ForwardSimulator.from_cfg(pair_config(overrides, center_name, others_name), planner, predictor)
-        parts["A"][label] = stage_a_parts(_executed(sim, scene, rows, chunk), real_a, float(cfg.env.dt))
+        parts["A"][label] = stage_a_parts(_executed(sim, scene, rows, chunk), real_a, float(cfg.env.dt)).assign(
+            scenario=scenarios[rows["world"].numpy()])
         if b_inputs is not None:
             b_scene, b_center, b_cand, b_real = b_inputs
             out = _chunked(sim, b_scene, b_center, b_cand, b_real["valid"], chunk)
-            parts["B"][label] = stage_b_parts(dict(out.items()), b_real, float(cfg.env.dt))
+            parts["B"][label] = stage_b_parts(dict(out.items()), b_real, float(cfg.env.dt)).assign(
+                scenario=scenarios[torch.cat(stage_b.world).numpy()])
         log.info("fidelity %s: %.1f s", label, time.perf_counter() - t1)
         if progress:
             print(f"  {label}: simulated in {time.perf_counter() - t1:.1f} s", flush=True)
     table = pd.concat([summary(parts[s], s) for s in ("A", "B") if parts[s]], ignore_index=True)
     info = dict(rows=len(rows), states=0 if b_inputs is None else len(b_inputs[1]), episodes=episodes,
                 steps=batch.batch_size[1] - math.ceil(int(cfg.model.horizon) / frames),
-                world="torch" if stage_b.batched else "highway_env", play_s=t_play, total_s=time.perf_counter() - t0)
+                world="torch" if stage_b.batched else "highway_env", play_s=t_play, total_s=time.perf_counter() - t0,
+                scenarios=sorted(set(scenarios.tolist())))
     return FidelityResult(parts, table, info)
 
 
 def _closed_loop(cfg, planner, reward, aligned, episodes: int, states: int, steps: int | None):
     """1. The greedy closed loop on the bench's seeds, ``steps`` decision steps (default the probe duration) and a
     horizon's run-out; on ``world=torch``, Stage B's copies at about ``states`` of its states. Returns the batch
-    ``[E, S]``, the Stage B states (:class:`_StageB`) and the frames per decision step."""
+    ``[E, S]``, the Stage B states (:class:`_StageB`), the frames per decision step and each world's scenario
+    ``[E]`` (its one episode's: the worlds are not reset)."""
     from omegaconf import OmegaConf
 
     from forsim.envs.batched import GROUP, make_batched_env
@@ -194,7 +233,7 @@ def _closed_loop(cfg, planner, reward, aligned, episodes: int, states: int, step
 
     with torch.inference_mode():
         batch = play(env, policy, fidelity_seeds(int(cfg.seed), episodes), steps + math.ceil(T / env.frames), on_state)
-    return batch, stage_b, env.frames
+    return batch, stage_b, env.frames, np.array(env.world.scenario_names(), dtype=object)
 
 
 def _stage_a_real(cfg, batch, frames: int, reward):
