@@ -486,20 +486,87 @@ def _values_text(runs, key: str, unit: str = "") -> str:
     return f"`{key}` varies: {', '.join(v + unit for v in values)}"
 
 
-def _varied_lines(shown, key: str) -> list[str]:
-    """``Table <T> (<where>): <line labels>`` of the tables whose lines name ``key`` (the tables split runs by it)."""
+def _varied_lines(shown, keys: Sequence[str]) -> list[str]:
+    """``Table <T> (<where>): <line labels>`` of the tables whose lines name a key of ``keys`` (the tables split runs
+    by it)."""
     out = []
     for r in shown:
         if _scenario_of(r.env) is None:
-            labels = [line.label for line in r.lines if any(k == key for k, _ in line.config)]
+            labels = [line.label for line in r.lines if any(k in keys for k, _ in line.config)]
             if labels:
                 out.append(f"Table {r.table.name} ({_where(r)}): {'; '.join(labels)}")
     return out
 
 
-def differences_section(report, shown, out: Path, fidelity: Sequence[Path] = ()) -> str:
-    from forsim.tables import paired_view
+def _cells(r, estimates) -> str:
+    """``metric difference [interval]`` of each metric of ``r``'s table with episode parts."""
     from forsim.tables.render import _paired_text
+
+    return ", ".join(f"{m.key} {_paired_text(estimates[m.key], m, tex=False)}" for m in r.table.metrics
+                     if m.parts is not None)
+
+
+def setting_effects(shown, keys: Sequence[str]) -> list[str]:
+    """``Table T (where), <line> − <line>: <paired cells>``: for each row of a whole table whose lines differ in a
+    config key of ``keys`` (runs at two settings), each other line minus the line with the most seeds (the sweep's
+    own setting), paired by seed and evaluation episode (:func:`forsim.tables.stats.paired_difference`)."""
+    from forsim.tables.stats import paired_difference
+
+    out = []
+    for r in shown:
+        if _scenario_of(r.env) is not None:
+            continue
+        by_row: dict[str, list] = {}
+        for line in r.lines:
+            if r.runs.get(line.key) and any(k in keys for k, _ in line.config):
+                by_row.setdefault(line.row.key, []).append(line)
+        for lines in by_row.values():
+            base = max(lines, key=lambda line: len(r.runs[line.key]))
+            for line in lines:
+                if line is not base:
+                    cells = _cells(r, {m.key: paired_difference(r.runs[line.key], r.runs[base.key], m)
+                                       for m in r.table.metrics})
+                    seeds = sorted(set(r.runs[line.key]) & set(r.runs[base.key]))
+                    out.append(f"Table {r.table.name} ({_where(r)}), {line.label} − {base.label} (seeds "
+                               f"{', '.join(map(str, seeds))}): {cells}")
+    return out
+
+
+def ablation_effects(shown, pairs: Sequence[tuple[str, str]]) -> list[str]:
+    """``Table T (where), <ablation line> − <its row's line>: <paired cells>`` for each ``(ablation row, row)`` of
+    ``pairs`` that a whole table has runs of (:func:`forsim.tables.paired_view`)."""
+    from forsim.tables import paired_view
+
+    out = []
+    for r in shown:
+        keys = {line.row.key for line in r.lines if r.runs.get(line.key)}
+        if _scenario_of(r.env) is not None:
+            continue
+        for ablation, base in pairs:
+            if ablation not in keys or base not in keys:
+                continue
+            for pair in paired_view(r, base).pairs:
+                if pair.line.row.key == ablation:
+                    out.append(f"Table {r.table.name} ({_where(r)}), {pair.line.label} − {pair.base.label}: "
+                               + _cells(r, pair.cells))
+    return out
+
+
+def _fidelity_periods(fidelity: Sequence[Path]) -> list[str]:
+    """``<folder>: decisions every d s, re-plans every r s`` of each fidelity source with a ``config.yaml``."""
+    from omegaconf import OmegaConf
+
+    out = []
+    for csv in fidelity:
+        config = csv.parent / "config.yaml"
+        if config.is_file():
+            cfg = OmegaConf.load(config)
+            out.append(f"`{csv.parent}`: decisions every {OmegaConf.select(cfg, 'env.decision_period')} s, re-plans "
+                       f"every {OmegaConf.select(cfg, 'rollout.replan_period')} s")
+    return out
+
+
+def differences_section(report, shown, out: Path, fidelity: Sequence[Path] = ()) -> str:
 
     whole = [r for r in report.runs if r.scenario is None and r.status != "skipped"]
     lines = ["## What differs from the paper's setting", "",
@@ -521,6 +588,13 @@ def differences_section(report, shown, out: Path, fidelity: Sequence[Path] = ())
             "highway-env's roads and drivers; highway_env: highway-env itself). Measured effect: none: no CARLA run "
             "exists here to compare with. What these sweeps do show is how much each result depends on the scenario: "
             "the per-scenario tables above.")
+    vmax = ablation_effects(shown, (("rift_vmax20", "rift"), ("forsim_vmax20", "forsim")))
+    text += (" One part of CARLA is measured: RIFT bounds the velocity reward at 20 m/s, CARLA's town speeds, where "
+             "these runs use the lane's speed limit (`reward.v_max`); "
+             + ("the ablation rows with RIFT's bound, paired with their own rows over the same evaluation episodes "
+                "([95 % interval], * excludes 0): " + "; ".join(vmax) + "." if vmax else
+                "not by these sweeps (no run of the rows \"..., v_max 20 m/s\"): `python -m forsim.run -m "
+                "sweep=ablations` runs them."))
     if len(worlds) > 1:
         text += (" Both real domains are in these sweeps: their tables are separate (`env=...@torch` beside "
                  "`env=...`), the same rows on each.")
@@ -533,16 +607,21 @@ def differences_section(report, shown, out: Path, fidelity: Sequence[Path] = ())
     text = ("**0.1 s ticks -> 0.5 s decisions.** RIFT's policy acts at every 0.1 s CARLA tick; here "
             + "; ".join(_values_text(whole, k, " s") for k in keys) + ".")
     if varied:
-        found = [x for k in varied for x in _varied_lines(shown, k)]
+        found = _varied_lines(shown, varied)
         text += (f" Measured: these sweeps vary {', '.join(f'`{k}`' for k in varied)}; the tables give each value "
                  "a line of its own, and the paired views compare each line with RIFT's line of the same value"
                  + (": " + "; ".join(found) if found else "") + ".")
+        effects = setting_effects(shown, varied)
+        if effects:
+            text += (" Each row at the other setting minus the same row at the sweep's, paired over the seeds both "
+                     "ran and the same evaluation episodes ([95 % interval], * excludes 0): " + "; ".join(effects)
+                     + ".")
     else:
         text += (" Measured effect: not by these sweeps (every run uses the one setting above); "
                  "`env.decision_period=0.1 rollout.replan_period=0.1` added to a sweep's command measures it.")
-    if len(fidelity) > 1:
-        text += (" The fidelity results above (" + ", ".join(f"`{f}`" for f in fidelity) + ") measure it where they "
-                 "were made at different periods; their CSVs do not record which.")
+    periods = _fidelity_periods(fidelity)
+    if periods:
+        text += " The fidelity results above were measured at: " + "; ".join(periods) + "."
     lines += [f"2. {text} See {reference_link('The 0.1 s cadence', out)}.", ""]
 
     # 3. nuPlan logs -> demos=human
@@ -551,17 +630,7 @@ def differences_section(report, shown, out: Path, fidelity: Sequence[Path] = ())
             "in CARLA, another domain; here the driving logs come from `demos` = " + ", ".join(demos)
             + " (`human`: human-like drivers drawn per episode on other roads, unlike the closed-loop world's own "
             "drivers, `conf/demos/human.yaml`; `matched`: the closed-loop world's own drivers, no domain shift).")
-    measured = []
-    for r in shown:
-        if _scenario_of(r.env) is not None or "il_matched" not in {line.row.key for line in r.lines}:
-            continue
-        view = paired_view(r, "il")
-        for pair in view.pairs:
-            if pair.line.row.key == "il_matched":
-                cells = [f"{m.key} {_paired_text(pair.cells[m.key], m, tex=False)}" for m in r.table.metrics
-                         if m.parts is not None]
-                measured.append(f"Table {r.table.name} ({_where(r)}), {pair.line.label} − {pair.base.label}: "
-                                + ", ".join(cells))
+    measured = ablation_effects(shown, (("il_matched", "il"),))
     if measured:
         text += (" Measured (IL pre-trained on matched logs minus IL on the paper's logs, paired over the same "
                  "evaluation episodes, [95 % interval], * excludes 0): " + "; ".join(measured) + ".")

@@ -39,13 +39,17 @@ def episode_values(name: str, seed: int) -> dict[str, np.ndarray]:
     return {**values, "ORR": rng.uniform(0, 1, 6), "ACT": rng.uniform(1, 3, 6)}
 
 
-def write_run(sweep: Path, name: str, seed: int, finished: bool = True) -> Path:
+def write_run(sweep: Path, name: str, seed: int, finished: bool = True, period: float = 0.5,
+              cpk_shift: float = 0.0) -> Path:
+    """One run folder; ``period`` its decision and re-plan period [s], ``cpk_shift`` added to each episode's CPK."""
     folder = sweep / f"experiment={name},seed={seed}"
-    algo, rollout, others = CHOICES[name]
+    algo, rollout, others = CHOICES[name.removesuffix("_vmax20")]
+    v_max = 20.0 if name.endswith("_vmax20") else None  # RIFT's CARLA bound of the velocity reward: an ablation row
     (folder / ".hydra").mkdir(parents=True)
-    cfg = {"experiment": name, "seed": seed, "algo": {"name": algo}, "rollout": {"name": rollout, "replan_period": 0.5},
-           "others": {"name": others}, "demos": {"name": "human"}, "world": {"name": "torch"},
-           "env": {"name": "mix", "dt": 0.1, "decision_period": 0.5, "mix": {"highway": 1.0, "roundabout": 1.0}},
+    cfg = {"experiment": name, "seed": seed, "algo": {"name": algo},
+           "rollout": {"name": rollout, "replan_period": period}, "others": {"name": others},
+           "demos": {"name": "human"}, "world": {"name": "torch"},
+           "env": {"name": "mix", "dt": 0.1, "decision_period": period, "mix": {"highway": 1.0, "roundabout": 1.0}},
            "budget": {"name": "small"}, "cache_dir": "outputs/cache"}
     OmegaConf.save(OmegaConf.create(cfg), folder / ".hydra" / "config.yaml")
     task = [f"experiment={name}", f"seed={seed}", "sweep=main"]
@@ -55,7 +59,7 @@ def write_run(sweep: Path, name: str, seed: int, finished: bool = True) -> Path:
         "overrides": {"hydra": [f"hydra.sweep.dir={sweep}", "hydra.mode=MULTIRUN"], "task": task}}}),
         folder / ".hydra" / "hydra.yaml")
     log = []
-    for start, end in TIMES[(name, seed)]:
+    for start, end in TIMES.get((name, seed), [(30, 40)]):
         stamp = lambda minutes: f"[{T0 + timedelta(minutes=minutes):%Y-%m-%d %H:%M:%S},000]"  # noqa: E731
         log += [f"{stamp(start)}[forsim][INFO] - forsim run: env=mix algo={algo} seed={seed}",
                 f"{stamp(start)}[forsim][INFO] - run folder: {folder.resolve()}",
@@ -66,7 +70,8 @@ def write_run(sweep: Path, name: str, seed: int, finished: bool = True) -> Path:
     (folder / "run.log").write_text("\n".join(log) + "\n")
     if not finished:
         return folder
-    values = episode_values(name, seed)
+    values = episode_values(name.removesuffix("_vmax20"), seed)
+    values["CPK"] = values["CPK"] + cpk_shift
     frame = pd.DataFrame({"episode": range(6), "seed": [100 * seed + k for k in range(6)]})
     for m in REGISTRY:
         frame[m.key] = np.asarray(values.get(m.key, np.full(6, 0.5)), dtype=float)
@@ -77,7 +82,7 @@ def write_run(sweep: Path, name: str, seed: int, finished: bool = True) -> Path:
     frame.insert(2, "scenario", SCENARIOS)
     frame.to_csv(folder / "episode_metrics.csv", index=False)
     identity = {"experiment": name, "algo": algo, "rollout": rollout, "others": others, "demos": "human", "env": "mix",
-                "world": "torch", "budget": "small", "v_max": None, "seed": seed}
+                "world": "torch", "budget": "small", "v_max": v_max, "seed": seed}
     pd.DataFrame([{**frame[list(metric_keys())].mean().to_dict(), **identity}]).to_csv(folder / "metrics.csv",
                                                                                         index=False)
     by_scenario = frame.groupby("scenario", sort=False)[list(metric_keys())].mean().reset_index()
@@ -260,6 +265,26 @@ def test_the_page_shows_the_sweeps_results(sweep, tmp_path, monkeypatch):
         assert f"](figures/{name})" in page
     caption = next(x for x in page.splitlines() if x.startswith("*Figure: Table I, env=mix@torch,"))
     assert "with a result (Pluto, RIFT-Pluto, ForSim-Pluto (ours))" in caption and "GRPO-Pluto" in caption
+
+
+def test_a_setting_the_sweeps_vary_is_measured_row_by_row(sweep, tmp_path):
+    """RIFT at 0.1 s on seed 0 (each episode's CPK its 0.5 s value + 0.25) beside the sweep at 0.5 s: the page's
+    cadence item gives RIFT at 0.1 s minus RIFT at 0.5 s, paired over seed 0's episodes."""
+    cadence = tmp_path / "sweeps" / "cadence"
+    write_run(cadence, "rift", 0, period=0.1, cpk_shift=0.25)
+    for seed in SEEDS:  # and the ablation row with RIFT's bound of the velocity reward: CPK RIFT's - 0.5
+        write_run(sweep, "rift_vmax20", seed, cpk_shift=-0.5)
+    assert main([str(sweep), str(cadence), "--out", str(tmp_path / "site")]) == 0
+    page = (tmp_path / "site" / "results.md").read_text()
+    item = next(x for x in page.splitlines() if x.startswith("2. **0.1 s ticks -> 0.5 s decisions.**"))
+    assert "`env.decision_period` varies: 0.1 s, 0.5 s" in item
+    effect = item[item.index("Each row at the other setting"):]
+    assert "RIFT-Pluto [env.decision_period=0.1, rollout.replan_period=0.1] − RIFT-Pluto [env.decision_period=0.5, " \
+           "rollout.replan_period=0.5] (seeds 0): CPK +0.25 [+0.25, +0.25]" in effect
+    assert "ForSim" not in effect and "Pluto [" not in effect.replace("RIFT-Pluto [", "")  # one row ran at 0.1 s
+    carla = next(x for x in page.splitlines() if x.startswith("1. **CARLA towns"))
+    assert "RIFT-Pluto, v_max 20 m/s [env.decision_period=0.5] − RIFT-Pluto [env.decision_period=0.5, " \
+           "rollout.replan_period=0.5]: CPK -0.50 [-0.50, -0.50]*" in carla
 
 
 @pytest.mark.parametrize("case", ["empty", "missing", "run folder", "out parent", "fidelity"])
