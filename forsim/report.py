@@ -607,15 +607,18 @@ def differences_section(report, shown, out: Path, fidelity: Sequence[Path] = ())
     text = ("**0.1 s ticks -> 0.5 s decisions.** RIFT's policy acts at every 0.1 s CARLA tick; here "
             + "; ".join(_values_text(whole, k, " s") for k in keys) + ".")
     if varied:
-        found = _varied_lines(shown, varied)
+        effects = setting_effects(shown, varied)
+        found = [] if effects else _varied_lines(shown, varied)
         text += (f" Measured: these sweeps vary {', '.join(f'`{k}`' for k in varied)}; the tables give each value "
                  "a line of its own, and the paired views compare each line with RIFT's line of the same value"
                  + (": " + "; ".join(found) if found else "") + ".")
-        effects = setting_effects(shown, varied)
         if effects:
             text += (" Each row at the other setting minus the same row at the sweep's, paired over the seeds both "
                      "ran and the same evaluation episodes ([95 % interval], * excludes 0): " + "; ".join(effects)
                      + ".")
+        if "env.decision_period" in varied:
+            text += (" R (reward per CBV decision step) sums a fifth of the time per step at 0.1 s, so it does not "
+                     "compare across periods; UC (the share of uncomfortable CBV steps) samples five times as often.")
     else:
         text += (" Measured effect: not by these sweeps (every run uses the one setting above); "
                  "`env.decision_period=0.1 rollout.replan_period=0.1` added to a sweep's command measures it.")
@@ -649,8 +652,8 @@ CURVE_COLORS = ("#7f8c8d", "#8e44ad")
 
 
 def rift_and_forsim(shown) -> list[tuple[str, dict[int, Path]]]:
-    """RIFT's and ForSim's run folders per seed (their Table I rows' first line with runs; or the rows of another
-    table with the same choices), of the first whole-env table that has both."""
+    """RIFT's and ForSim's run folders per seed (their Table I rows' line with the most seeds, the first of those;
+    or the rows of another table with the same choices), of the first whole-env table that has both."""
     from forsim.rows import rows_of
 
     wanted = [next(r for r in rows_of("I") if r.key == key) for key in ("rift", "forsim")]
@@ -659,7 +662,8 @@ def rift_and_forsim(shown) -> list[tuple[str, dict[int, Path]]]:
             continue
         found = []
         for row in wanted:
-            line = next((x for x in res.lines if x.row.choices == row.choices and res.runs.get(x.key)), None)
+            lines = [x for x in res.lines if x.row.choices == row.choices and res.runs.get(x.key)]
+            line = max(lines, key=lambda x: len(res.runs[x.key]), default=None)  # max keeps the first of a tie
             if line is not None:
                 found.append((line.label, {s: run.path for s, run in sorted(res.runs[line.key].items())}))
         if len(found) == 2:
