@@ -994,7 +994,7 @@ def cluster_line() -> str:
     return "python -m forsim.run -m sweep=main hydra/launcher=submitit_slurm hydra.launcher.partition=..."
 
 
-def provenance_section(folders: Sequence[Path], report, argv: Sequence[str]) -> str:
+def provenance_section(folders: Sequence[Path], report, argv: Sequence[str], out: Path) -> str:
     import torch
 
     whole = [r for r in report.runs if r.scenario is None]
@@ -1042,7 +1042,11 @@ def provenance_section(folders: Sequence[Path], report, argv: Sequence[str]) -> 
     lines += ["", "### On a cluster", "",
               "With the `cluster` extra (`pip install -e \".[cluster]\"`: Hydra's submitit launcher), each sweep's "
               "command with `hydra/launcher=submitit_slurm` runs its jobs on SLURM (the README):", "",
-              f"    {cluster_line()}"]
+              f"    {cluster_line()}", "",
+              "At the paper's scale (`budget=paper`: the paper's model size, 400 log episodes, 100 iterations of 2,048 "
+              "steps, 1,000 evaluation episodes) a run does not fit this machine: its stages were measured one by one "
+              "and extrapolated, with the table's command and its expected cost, in "
+              f"{reference_link('Cluster scale', out)}."]
     return "\n".join(lines)
 
 
@@ -1097,7 +1101,7 @@ def make_report(folders: Sequence[str | Path], out: str | Path = "docs", fidelit
     body = [tables_section(shown, figures, where, made, left_out), claims_section(groups),
             fidelity_section(sources, figures, where, made), differences_section(report, shown, where, sources),
             curves_section(shown, figures, where, made), junction_section(run, figures, where, made, notes),
-            provenance_section(sweeps, report, argv)]
+            provenance_section(sweeps, report, argv, where)]
     toc = ["Contents: " + " · ".join(f"[{h[3:]}](#{slug(h[3:])})" for part in body for h in part.splitlines()
                                       if h.startswith("## ")), ""]
     prefixes = tuple(f"Table {name} (" for name in dict.fromkeys(r.table.name for r in shown))
