@@ -1,5 +1,5 @@
 """The results page: ``python -m forsim.report <sweep folder> [<sweep folder> ...] [--out docs]
-[--fidelity <folder or csv>] [--gif-run <run folder>]``.
+[--fidelity <folder or csv>] [--setting <sweep folder>] [--gif-run <run folder>]``.
 
 Writes ``<out>/results.md`` and its figures ``<out>/figures/*.png`` from the run folders alone: nothing is trained
 or evaluated again, and every number on the page is read from the folders given (``metrics.csv``,
@@ -24,8 +24,10 @@ The page, in order:
    (``forsim.bench.fidelity.plot``); else the command that makes it.
 4. **What differs from the paper's setting**: CARLA -> highway-env's scenarios, 0.1 s ticks -> 0.5 s decisions,
    nuPlan logs -> ``demos=human``, each with the runs' own settings (read from their configs), its measured effect
-   where these folders measure one (a line per value of a swept key; IL on matched logs against IL), and the
-   section of ``docs/reference.md`` that discusses it. No number is printed that the folders do not hold.
+   where these folders measure one (each row at another value of a swept key against the same row at the sweep's,
+   e.g. the runs of ``--setting`` folders: runs that change a setting of the main folders' runs, kept out of the
+   tables and claims; IL on matched logs against IL; RIFT's velocity bound against RIFT), and the section of
+   ``docs/reference.md`` that discusses it. No number is printed that the folders do not hold.
 5. **Training curves**: RIFT's and ForSim's fine-tuning scalars side by side, every seed (``finetune/scalars``).
 6. **A junction episode** (``--gif-run``): frames of ``forsim.viz.save_episode_gif``'s rendering of a roundabout or
    intersection episode of that run, tiled in one PNG; it needs the run's pre-trained model in the cache, and is
@@ -566,9 +568,24 @@ def _fidelity_periods(fidelity: Sequence[Path]) -> list[str]:
     return out
 
 
-def differences_section(report, shown, out: Path, fidelity: Sequence[Path] = ()) -> str:
+def setting_tables(sweeps: Sequence[Path], settings: Sequence[Path]) -> tuple[list, list]:
+    """The whole-env tables of the ``settings`` folders' runs together with the main ``sweeps``' runs of the same
+    (env, world, budget), and the settings' runs: what :func:`setting_effects` pairs, apart from the page's tables."""
+    from forsim.rows import TABLE_NAMES
+    from forsim.tables.aggregate import build_tables
+    from forsim.tables.runs import find_runs
 
-    whole = [r for r in report.runs if r.scenario is None and r.status != "skipped"]
+    extra = [r for r in find_runs(settings) if r.scenario is None]
+    where = {(r.table_env, r.budget) for r in extra}
+    main = [r for r in find_runs(sweeps) if r.scenario is None and (r.table_env, r.budget) in where]
+    return build_tables(main + extra, TABLE_NAMES), extra
+
+
+def differences_section(report, shown, out: Path, fidelity: Sequence[Path] = (), setting: tuple = ([], [])) -> str:
+    """``setting``: :func:`setting_tables`' tables and runs (none: the main folders' own tables measure any setting
+    they vary)."""
+    set_shown, set_runs = setting
+    whole = [r for r in [*report.runs, *set_runs] if r.scenario is None and r.status != "skipped"]
     lines = ["## What differs from the paper's setting", "",
              "The paper fine-tunes Pluto in CARLA; forsim reproduces the method on highway-env. The three largest "
              "changes, the runs' own settings (read from their `.hydra/config.yaml`) and what these folders measure "
@@ -607,7 +624,7 @@ def differences_section(report, shown, out: Path, fidelity: Sequence[Path] = ())
     text = ("**0.1 s ticks -> 0.5 s decisions.** RIFT's policy acts at every 0.1 s CARLA tick; here "
             + "; ".join(_values_text(whole, k, " s") for k in keys) + ".")
     if varied:
-        effects = setting_effects(shown, varied)
+        effects = setting_effects(set_shown or shown, varied)
         found = [] if effects else _varied_lines(shown, varied)
         text += (f" Measured: these sweeps vary {', '.join(f'`{k}`' for k in varied)}; the tables give each value "
                  "a line of its own, and the paired views compare each line with RIFT's line of the same value"
@@ -994,10 +1011,13 @@ def cluster_line() -> str:
     return "python -m forsim.run -m sweep=main hydra/launcher=submitit_slurm hydra.launcher.partition=..."
 
 
-def provenance_section(folders: Sequence[Path], report, argv: Sequence[str], out: Path) -> str:
+def provenance_section(folders: Sequence[Path], runs, argv: Sequence[str], out: Path,
+                       tabled: Sequence[Path] | None = None) -> str:
+    """``folders``: every sweep folder the page reads, ``runs`` their runs; ``tabled``: those of the tables and
+    claims (default all)."""
     import torch
 
-    whole = [r for r in report.runs if r.scenario is None]
+    whole = [r for r in runs if r.scenario is None]
     lines = ["## How these results were made", "", "### Commands", ""]
     rows, all_notes, threads, codes, hosts = [], [], set(), {}, set()
     for folder in folders:
@@ -1020,7 +1040,7 @@ def provenance_section(folders: Sequence[Path], report, argv: Sequence[str], out
         else:
             rows.append([f"`{folder}`", f"{len(runs) - unfinished} / {len(runs)}", *["—"] * 5])
         all_notes += [f"`{folder}`: {n}" for n in notes]
-    names = " ".join(shlex.quote(str(f)) for f in folders)
+    names = " ".join(shlex.quote(str(f)) for f in (folders if tabled is None else tabled))
     lines += ["", "The tables and the claims of the same folders, as files of their own: "
               f"`python -m forsim.tables {names} --out DIR`, `python -m forsim.claims {names} --out DIR`. This page: "
               f"`python -m forsim.report {' '.join(shlex.quote(a) for a in argv)}`.", "",
@@ -1054,7 +1074,8 @@ def provenance_section(folders: Sequence[Path], report, argv: Sequence[str], out
 
 
 def make_report(folders: Sequence[str | Path], out: str | Path = "docs", fidelity: Sequence[str | Path] = (),
-                gif_run: str | Path | None = None, argv: Sequence[str] | None = None) -> Page:
+                gif_run: str | Path | None = None, argv: Sequence[str] | None = None,
+                setting: Sequence[str | Path] = ()) -> Page:
     """Check the input (``BadInput``, nothing written), then write ``<out>/results.md`` and ``<out>/figures/``."""
     from forsim.claims import judge_all
     from forsim.rows import TABLE_NAMES
@@ -1065,6 +1086,7 @@ def make_report(folders: Sequence[str | Path], out: str | Path = "docs", fidelit
     where = check_out(out)
     sources = [check_fidelity(f) for f in fidelity]
     run = check_gif_run(gif_run) if gif_run is not None else None
+    settings = check_folders(setting) if setting else []
     quiet = [logging.getLogger(n) for n in ("forsim.tables", "forsim.claims", "forsim.tables.runs")]
     levels = [q.level for q in quiet]
     for q in quiet:
@@ -1073,6 +1095,7 @@ def make_report(folders: Sequence[str | Path], out: str | Path = "docs", fidelit
         with tempfile.TemporaryDirectory() as tmp:  # make_tables' own files: not part of the page
             report = make_tables(sweeps, out=tmp, figures=False, curves=False, tables=TABLE_NAMES)
         output_folder(where, sweeps, [r for r in report.runs if r.scenario is None])
+        changed = setting_tables(sweeps, settings) if settings else ([], [])
     except NoTables as err:
         raise BadInput(f"no table can be made: {err}") from err
     except OutputInRunFolder as err:
@@ -1099,9 +1122,10 @@ def make_report(folders: Sequence[str | Path], out: str | Path = "docs", fidelit
             f"{sum(r.scenario is None for r in report.runs)} run folders; "
             f"{sum(r.scenario is None and r.status == 'ok' for r in report.runs)} with a result.", ""]
     body = [tables_section(shown, figures, where, made, left_out), claims_section(groups),
-            fidelity_section(sources, figures, where, made), differences_section(report, shown, where, sources),
+            fidelity_section(sources, figures, where, made),
+            differences_section(report, shown, where, sources, changed),
             curves_section(shown, figures, where, made), junction_section(run, figures, where, made, notes),
-            provenance_section(sweeps, report, argv, where)]
+            provenance_section([*sweeps, *settings], [*report.runs, *changed[1]], argv, where, sweeps)]
     toc = ["Contents: " + " · ".join(f"[{h[3:]}](#{slug(h[3:])})" for part in body for h in part.splitlines()
                                       if h.startswith("## ")), ""]
     prefixes = tuple(f"Table {name} (" for name in dict.fromkeys(r.table.name for r in shown))
@@ -1131,6 +1155,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                       "must exist)")
     parser.add_argument("--fidelity", action="append", default=[], metavar="FOLDER_OR_CSV",
                         help="python -m forsim.bench fidelity's output folder (or its fidelity.csv); repeatable")
+    parser.add_argument("--setting", action="append", default=[], metavar="FOLDER",
+                        help="a sweep folder whose runs change a setting of the main folders' runs (e.g. "
+                             "env.decision_period=0.1): shown as each row's paired effect in 'What differs from the "
+                             "paper's setting', not in the tables and claims; repeatable")
     parser.add_argument("--gif-run", default=None, metavar="RUN",
                         help="a run folder: tile frames of one of its junction evaluation episodes (needs its "
                              "pre-trained model in the cache)")
@@ -1138,7 +1166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     raw = list(sys.argv[1:] if argv is None else argv)
     try:
-        page = make_report(args.folders, args.out, args.fidelity, args.gif_run, argv=raw)
+        page = make_report(args.folders, args.out, args.fidelity, args.gif_run, argv=raw, setting=args.setting)
     except BadInput as err:
         print(f"python -m forsim.report: nothing written: {err}", file=sys.stderr)
         return 2

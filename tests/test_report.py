@@ -267,15 +267,21 @@ def test_the_page_shows_the_sweeps_results(sweep, tmp_path, monkeypatch):
     assert "with a result (Pluto, RIFT-Pluto, ForSim-Pluto (ours))" in caption and "GRPO-Pluto" in caption
 
 
-def test_a_setting_the_sweeps_vary_is_measured_row_by_row(sweep, tmp_path):
+@pytest.mark.parametrize("how", ["folder", "setting"])
+def test_a_setting_the_sweeps_vary_is_measured_row_by_row(sweep, tmp_path, how):
     """RIFT at 0.1 s on seed 0 (each episode's CPK its 0.5 s value + 0.25) beside the sweep at 0.5 s: the page's
-    cadence item gives RIFT at 0.1 s minus RIFT at 0.5 s, paired over seed 0's episodes."""
+    cadence item gives RIFT at 0.1 s minus RIFT at 0.5 s, paired over seed 0's episodes, whether its folder is one of
+    the tables' or a --setting folder (then kept out of the tables and claims)."""
     cadence = tmp_path / "sweeps" / "cadence"
     write_run(cadence, "rift", 0, period=0.1, cpk_shift=0.25)
     for seed in SEEDS:  # and the ablation row with RIFT's bound of the velocity reward: CPK RIFT's - 0.5
         write_run(sweep, "rift_vmax20", seed, cpk_shift=-0.5)
-    assert main([str(sweep), str(cadence), "--out", str(tmp_path / "site")]) == 0
+    given = [str(cadence)] if how == "folder" else ["--setting", str(cadence)]
+    assert main([str(sweep), *given, "--out", str(tmp_path / "site")]) == 0
     page = (tmp_path / "site" / "results.md").read_text()
+    body = page[:page.index("## What differs")]
+    assert ("decision_period=0.1" in body) == (how == "folder")  # a --setting run is in no table, no claim
+    assert f"- `{cadence}` (1 run folders):" in page  # its command and wall time are in the provenance
     item = next(x for x in page.splitlines() if x.startswith("2. **0.1 s ticks -> 0.5 s decisions.**"))
     assert "`env.decision_period` varies: 0.1 s, 0.5 s" in item
     effect = item[item.index("Each row at the other setting"):]
@@ -283,11 +289,12 @@ def test_a_setting_the_sweeps_vary_is_measured_row_by_row(sweep, tmp_path):
            "rollout.replan_period=0.5] (seeds 0): CPK +0.25 [+0.25, +0.25]" in effect
     assert "ForSim" not in effect and "Pluto [" not in effect.replace("RIFT-Pluto [", "")  # one row ran at 0.1 s
     carla = next(x for x in page.splitlines() if x.startswith("1. **CARLA towns"))
-    assert "RIFT-Pluto, v_max 20 m/s [env.decision_period=0.5] − RIFT-Pluto [env.decision_period=0.5, " \
-           "rollout.replan_period=0.5]: CPK -0.50 [-0.50, -0.50]*" in carla
+    vmax = {"folder": "RIFT-Pluto, v_max 20 m/s [env.decision_period=0.5] − RIFT-Pluto [env.decision_period=0.5, "
+                      "rollout.replan_period=0.5]", "setting": "RIFT-Pluto, v_max 20 m/s − RIFT-Pluto"}[how]
+    assert vmax + ": CPK -0.50 [-0.50, -0.50]*" in carla
 
 
-@pytest.mark.parametrize("case", ["empty", "missing", "run folder", "out parent", "fidelity"])
+@pytest.mark.parametrize("case", ["empty", "missing", "run folder", "out parent", "fidelity", "setting"])
 def test_bad_input_fails_early_and_writes_nothing(sweep, tmp_path, capsys, case):
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -296,13 +303,14 @@ def test_bad_input_fails_early_and_writes_nothing(sweep, tmp_path, capsys, case)
     argv = {"empty": [str(empty)], "missing": [str(tmp_path / "nowhere")],
             "run folder": [str(sweep / "experiment=il,seed=0")],
             "out parent": [str(sweep), "--out", str(tmp_path / "no" / "such" / "docs")],
-            "fidelity": [str(sweep), "--fidelity", str(empty)]}[case]
+            "fidelity": [str(sweep), "--fidelity", str(empty)], "setting": [str(sweep), "--setting", str(empty)]}[case]
     assert main(argv + (["--out", str(out)] if "--out" not in argv else [])) == 2
     err = capsys.readouterr().err
     assert "nothing written" in err
     expected = {"empty": [str(empty), "no run folder below it", "python -m forsim.run -m sweep=main"],
                 "missing": ["nowhere: no such folder"], "run folder": ["a run folder, not a sweep folder", str(sweep)],
-                "out parent": ["parent folder", "does not exist"], "fidelity": ["no fidelity.csv"]}[case]
+                "out parent": ["parent folder", "does not exist"], "fidelity": ["no fidelity.csv"],
+                "setting": [str(empty), "no run folder below it"]}[case]
     assert all(x in err for x in expected), err
     assert not out.exists() and not (tmp_path / "no").exists()
     assert not any(p.name in ("results.md", "figures") for p in tmp_path.rglob("*"))
