@@ -512,6 +512,7 @@ def setting_effects(shown, keys: Sequence[str]) -> list[str]:
     """``Table T (where), <line> − <line>: <paired cells>``: for each row of a whole table whose lines differ in a
     config key of ``keys`` (runs at two settings), each other line minus the line with the most seeds (the sweep's
     own setting), paired by seed and evaluation episode (:func:`forsim.tables.stats.paired_difference`)."""
+    from forsim.tables import paired_view
     from forsim.tables.stats import paired_difference
 
     out = []
@@ -531,6 +532,13 @@ def setting_effects(shown, keys: Sequence[str]) -> list[str]:
                     seeds = sorted(set(r.runs[line.key]) & set(r.runs[base.key]))
                     out.append(f"Table {r.table.name} ({_where(r)}), {line.label} − {base.label} (seeds "
                                f"{', '.join(map(str, seeds))}): {cells}")
+        if r.table.name == "I" and {"rift", "forsim"} <= set(by_row):  # C1's comparison at each setting
+            bases = {line.key: max(lines, key=lambda x: len(r.runs[x.key])).key for lines in by_row.values()
+                     for line in lines}
+            for pair in paired_view(r, "rift").pairs:
+                if pair.line.row.key == "forsim" and bases[pair.line.key] != pair.line.key:
+                    out.append(f"Table I ({_where(r)}), {pair.line.label} − {pair.base.label}: "
+                               + _cells(r, pair.cells))
     return out
 
 
