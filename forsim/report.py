@@ -448,13 +448,19 @@ def fidelity_section(sources: Sequence[Path], figures: Path, out: Path, made: li
             if "scenario" not in d:
                 d = d.assign(scenario=WHOLE)
             if len(d):
-                lines += ["", "| units | a − b | measure | difference [95 % interval] |", "|:--|:--|:--|--:|"]
-                for r in d.itertuples():
-                    star = "*" if str(r.excludes_zero) == "True" else ""
-                    lines.append(f"| {r.scenario} | {_pair_label(r.a)} − {_pair_label(r.b)} | {r.stage}: {r.measure} | "
-                                 f"{_value(r.value, r.low, r.high, 3, '+')}{star} |")
-                lines += ["", "Paired over the same units (`fidelity_differences.csv`; `all`: every unit, else one "
-                          "scenario's); *: the interval excludes 0."]
+                units = list(dict.fromkeys(d.scenario))  # all first, then each scenario, as the bench wrote them
+                lines += ["", "| a − b | measure | " + " | ".join(units) + " |", "|:--|:--|" + "--:|" * len(units)]
+                cell = {(r.a, r.b, r.stage, r.measure, r.scenario): r for r in d.itertuples()}
+                for a, b, stage, measure in dict.fromkeys(zip(d.a, d.b, d.stage, d.measure, strict=True)):
+                    cells = []
+                    for u in units:
+                        r = cell.get((a, b, stage, measure, u))
+                        star = "*" if r is not None and str(r.excludes_zero) == "True" else ""
+                        cells.append("—" if r is None else _value(r.value, r.low, r.high, 3, "+") + star)
+                    lines.append(f"| {_pair_label(a)} − {_pair_label(b)} | {stage}: {measure} | "
+                                 + " | ".join(cells) + " |")
+                lines += ["", "Paired differences [95 % interval] over the same units (`fidelity_differences.csv`; "
+                          "`all`: every unit, else one scenario's); *: the interval excludes 0."]
         drawn = [(summary, ""), (per_scenario_labels(scenarios) if len(scenarios) else scenarios, "_scenarios")]
         for table, tag in drawn:
             if any(not table[(table.stage == s) & (table.measure == m)].empty for s, m, _ in FIGURE):

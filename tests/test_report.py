@@ -193,6 +193,10 @@ def test_the_page_shows_the_sweeps_results(sweep, tmp_path, monkeypatch):
                   for scenario, shift, units in (("all", 0.0, 40), ("roundabout", 0.2, 10)) for p, base in pairs
                   for s, m, v in (("B", "rho", base), ("A", "recall", base - 0.1))]).to_csv(fidelity / "fidelity.csv",
                                                                                           index=False)
+    pd.DataFrame([{"scenario": u, "a": "aligned+stepwise", "b": "trajectory_tracking+constant_action", "stage": "B",
+                   "measure": "rho", "value": v, "low": v - 0.01, "high": v + 0.01, "excludes_zero": True, "reason": ""}
+                  for u, v in (("all", 0.1), ("roundabout", 0.2))]).to_csv(fidelity / "fidelity_differences.csv",
+                                                                           index=False)
     (fidelity / "config.yaml").write_text("seed: 0\nenv: {name: mix, decision_period: 0.5}\nworld: {name: torch}\n"
                                           "budget: {name: small}\nrollout: {replan_period: 0.5}\n")
     out = tmp_path / "site"
@@ -244,6 +248,8 @@ def test_the_page_shows_the_sweeps_results(sweep, tmp_path, monkeypatch):
     assert "| trajectory_tracking+constant_action (RIFT) | 0.80 [0.75, 0.85] | 0.70 [0.65, 0.75] |" in page
     assert "| roundabout: aligned+stepwise (ForSim) | 0.70 [0.65, 0.75] | 0.60 [0.55, 0.65] |" in page
     assert "Measured on `env=mix world=torch budget=small seed=0`, decisions every 0.5 s" in page
+    assert ("| aligned+stepwise (ForSim) − trajectory_tracking+constant_action (RIFT) | B: rho | "
+            "+0.100 [+0.090, +0.110]* | +0.200 [+0.190, +0.210]* |") in page
     assert "`env.decision_period` = 0.5 s" in page and "weights highway 1.0, roundabout 1.0" in page
     assert "The 0.1 s cadence" in page and "no run of the row \"Pluto, matched logs\"" in page
     assert f"`python -m forsim.run -m sweep=main hydra.sweep.dir={sweep}`" in page
