@@ -47,6 +47,7 @@ a readable ``fidelity.csv``; a ``--gif-run`` that is not a run folder; folders w
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import math
 import os
@@ -514,10 +515,16 @@ def _cells(r, estimates) -> str:
                      if m.parts is not None)
 
 
-def setting_effects(shown, keys: Sequence[str]) -> list[str]:
+def _has_own_run(result, moved: set[Path], line) -> bool:
+    """Whether ``line`` of ``result`` has a run that is not one of ``moved`` (paths)."""
+    return any(run.path.resolve() not in moved for run in result.runs[line.key].values())
+
+
+def setting_effects(shown, keys: Sequence[str], changed: Sequence = ()) -> list[str]:
     """``Table T (where), <line> − <line>: <paired cells>``: for each row of a whole table whose lines differ in a
-    config key of ``keys`` (runs at two settings), each other line minus the line with the most seeds (the sweep's
-    own setting), paired by seed and evaluation episode (:func:`forsim.tables.stats.paired_difference`)."""
+    config key of ``keys`` (runs at two settings), each other line minus the sweep's own setting, paired by seed and
+    evaluation episode (:func:`forsim.tables.stats.paired_difference`). The sweep's setting: the line with the most
+    seeds among those with a run outside ``changed`` (the ``--setting`` folders' runs), or among all where none is."""
     from forsim.tables import paired_view
     from forsim.tables.stats import paired_difference
 
@@ -529,8 +536,9 @@ def setting_effects(shown, keys: Sequence[str]) -> list[str]:
         for line in r.lines:
             if r.runs.get(line.key) and any(k in keys for k, _ in line.config):
                 by_row.setdefault(line.row.key, []).append(line)
+        own = functools.partial(_has_own_run, r, {run.path.resolve() for run in changed})
         for lines in by_row.values():
-            base = max(lines, key=lambda line: len(r.runs[line.key]))
+            base = max([x for x in lines if own(x)] or lines, key=lambda line: len(r.runs[line.key]))
             for line in lines:
                 if line is not base:
                     cells = _cells(r, {m.key: paired_difference(r.runs[line.key], r.runs[base.key], m)
@@ -539,8 +547,8 @@ def setting_effects(shown, keys: Sequence[str]) -> list[str]:
                     out.append(f"Table {r.table.name} ({_where(r)}), {line.label} − {base.label} (seeds "
                                f"{', '.join(map(str, seeds))}): {cells}")
         if r.table.name == "I" and {"rift", "forsim"} <= set(by_row):  # C1's comparison at each setting
-            bases = {line.key: max(lines, key=lambda x: len(r.runs[x.key])).key for lines in by_row.values()
-                     for line in lines}
+            bases = {line.key: max([x for x in lines if own(x)] or lines, key=lambda x: len(r.runs[x.key])).key
+                     for lines in by_row.values() for line in lines}
             for pair in paired_view(r, "rift").pairs:
                 if pair.line.row.key == "forsim" and bases[pair.line.key] != pair.line.key:
                     out.append(f"Table I ({_where(r)}), {pair.line.label} − {pair.base.label}: "
@@ -638,7 +646,7 @@ def differences_section(report, shown, out: Path, fidelity: Sequence[Path] = (),
     text = ("**0.1 s ticks -> 0.5 s decisions.** RIFT's policy acts at every 0.1 s CARLA tick; here "
             + "; ".join(_values_text(whole, k, " s") for k in keys) + ".")
     if varied:
-        effects = setting_effects(set_shown or shown, varied)
+        effects = setting_effects(set_shown or shown, varied, set_runs)
         found = [] if effects else _varied_lines(shown, varied)
         text += (f" Measured: these sweeps vary {', '.join(f'`{k}`' for k in varied)}; the tables give each value "
                  "a line of its own, and the paired views compare each line with RIFT's line of the same value"

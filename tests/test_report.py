@@ -279,8 +279,10 @@ def test_a_setting_the_sweeps_vary_is_measured_row_by_row(sweep, tmp_path, how):
     cadence item gives RIFT at 0.1 s minus RIFT at 0.5 s, paired over seed 0's episodes, whether its folder is one of
     the tables' or a --setting folder (then kept out of the tables and claims)."""
     cadence = tmp_path / "sweeps" / "cadence"
-    write_run(cadence, "rift", 0, period=0.1, cpk_shift=0.25)
-    write_run(cadence, "forsim", 0, period=0.1, cpk_shift=0.25)
+    seeds = (0,) if how == "folder" else SEEDS  # as a --setting folder, as many seeds as the sweep: still the base
+    for seed in seeds:
+        write_run(cadence, "rift", seed, period=0.1, cpk_shift=0.25)
+        write_run(cadence, "forsim", seed, period=0.1, cpk_shift=0.25)
     for seed in SEEDS:  # and the ablation row with RIFT's bound of the velocity reward: CPK RIFT's - 0.5
         write_run(sweep, "rift_vmax20", seed, cpk_shift=-0.5)
     given = [str(cadence)] if how == "folder" else ["--setting", str(cadence)]
@@ -288,14 +290,15 @@ def test_a_setting_the_sweeps_vary_is_measured_row_by_row(sweep, tmp_path, how):
     page = (tmp_path / "site" / "results.md").read_text()
     body = page[:page.index("## What differs")]
     assert ("decision_period=0.1" in body) == (how == "folder")  # a --setting run is in no table, no claim
-    assert f"- `{cadence}` (2 run folders):" in page  # its command and wall time are in the provenance
+    assert f"- `{cadence}` ({2 * len(seeds)} run folders):" in page  # its command and wall time are in the provenance
     item = next(x for x in page.splitlines() if x.startswith("2. **0.1 s ticks -> 0.5 s decisions.**"))
     assert "`env.decision_period` varies: 0.1 s, 0.5 s" in item
     effect = item[item.index("Each row at the other setting"):]
     assert "RIFT-Pluto [env.decision_period=0.1, rollout.replan_period=0.1] − RIFT-Pluto [env.decision_period=0.5, " \
-           "rollout.replan_period=0.5] (seeds 0): CPK +0.25 [+0.25, +0.25]" in effect
+           "rollout.replan_period=0.5] (seeds " + ", ".join(map(str, seeds)) + "): CPK +0.25 [+0.25, +0.25]" in effect
     forsim = ("ForSim-Pluto (ours) [env.decision_period=0.1, rollout.replan_period=0.1] − ForSim-Pluto (ours) "
-              "[env.decision_period=0.5, rollout.replan_period=0.5] (seeds 0): CPK +0.25 [+0.25, +0.25]*")
+              "[env.decision_period=0.5, rollout.replan_period=0.5] (seeds " + ", ".join(map(str, seeds))
+              + "): CPK +0.25 [+0.25, +0.25]*")
     assert forsim in effect and "IL" not in effect and "GRPO" not in effect  # RIFT and ForSim ran at 0.1 s
     # and C1's comparison at 0.1 s: ForSim's CPK RIFT's - 2 on the highway, - 1 on the roundabout (seed 0's 6 episodes)
     c1 = ("ForSim-Pluto (ours) [env.decision_period=0.1, rollout.replan_period=0.1] − RIFT-Pluto "
