@@ -273,6 +273,7 @@ def test_the_page_shows_the_sweeps_results(sweep, tmp_path, monkeypatch):
     assert "with a result (Pluto, RIFT-Pluto, ForSim-Pluto (ours))" in caption and "GRPO-Pluto" in caption
 
 
+@pytest.mark.slow  # two pages, 7 s each, as the page test above
 @pytest.mark.parametrize("how", ["folder", "setting"])
 def test_a_setting_the_sweeps_vary_is_measured_row_by_row(sweep, tmp_path, how):
     """RIFT at 0.1 s on seed 0 (each episode's CPK its 0.5 s value + 0.25) beside the sweep at 0.5 s: the page's
