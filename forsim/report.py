@@ -47,6 +47,7 @@ a readable ``fidelity.csv``; a ``--gif-run`` that is not a run folder; folders w
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import logging
 import math
@@ -382,19 +383,27 @@ def _value(value: float, low: float, high: float, digits: int = 2, sign: str = "
     return text
 
 
-def _fidelity_setting(csv: Path) -> str:
-    """What the bench measured on, from the ``config.yaml`` it writes beside ``fidelity.csv`` ("" where none)."""
+def _fidelity_config(csv: Path):
+    """``key -> value`` ("?" where absent) of the ``config.yaml`` the bench writes beside ``fidelity.csv``; None
+    where there is none."""
     config = csv.parent / "config.yaml"
     if not config.is_file():
-        return ""
+        return None
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.load(config)
-    get = lambda key: OmegaConf.select(cfg, key, default="?")  # noqa: E731
+    return lambda key: OmegaConf.select(cfg, key, default="?")
+
+
+def _fidelity_setting(csv: Path) -> str:
+    """What the bench measured on, from its ``config.yaml`` ("" where none)."""
+    get = _fidelity_config(csv)
+    if get is None:
+        return ""
     return (f"Measured on `env={get('env.name')} world={get('world.name')} budget={get('budget.name')} "
             f"seed={get('seed')}`, decisions every {get('env.decision_period')} s, re-plans every "
-            f"{get('rollout.replan_period')} s (`{config}`), with that config's cached pre-trained models: the "
-            "sweeps' own where they share its config.")
+            f"{get('rollout.replan_period')} s (`{csv.parent / 'config.yaml'}`), with that config's cached "
+            "pre-trained models: the sweeps' own where they share its config.")
 
 
 def _fidelity_rows(summary, measures, label=_pair_label) -> list[str]:
@@ -439,10 +448,11 @@ def fidelity_section(sources: Sequence[Path], figures: Path, out: Path, made: li
                   + (f" ({units['B']} states)" if "B" in units else "") + " (`forsim.fidelity`)."
                   + ("" if setting else " No `config.yaml` beside the CSV: what it was measured on (env, world, "
                      "budget, decision period) is only as its folder's name and the command that made it say.")]
+        labelled = per_scenario_labels(scenarios) if len(scenarios) else scenarios
         if len(scenarios):
             lines += ["", "Each scenario's units alone (the same states and models; `scenario` in `fidelity.csv`):",
                       "", "| scenario: pair | " + " | ".join(head[1:]) + " |", "|:--|" + "--:|" * len(measures)]
-            lines += _fidelity_rows(per_scenario_labels(scenarios), measures, label=str)
+            lines += _fidelity_rows(labelled, measures, label=str)
         diffs = csv.parent / "fidelity_differences.csv"
         if diffs.is_file():
             d = pd.read_csv(diffs)
@@ -462,8 +472,7 @@ def fidelity_section(sources: Sequence[Path], figures: Path, out: Path, made: li
                                  + " | ".join(cells) + " |")
                 lines += ["", "Paired differences [95 % interval] over the same units (`fidelity_differences.csv`; "
                           "`all`: every unit, else one scenario's); *: the interval excludes 0."]
-        drawn = [(summary, ""), (per_scenario_labels(scenarios) if len(scenarios) else scenarios, "_scenarios")]
-        for table, tag in drawn:
+        for table, tag in ((summary, ""), (labelled, "_scenarios")):
             if any(not table[(table.stage == s) & (table.measure == m)].empty for s, m, _ in FIGURE):
                 png = figures / f"fidelity{'' if k == 0 else f'_{k}'}_{_file_name(name)}{tag}.png"
                 made.append(plot(table, png))
@@ -537,8 +546,10 @@ def setting_effects(shown, keys: Sequence[str], changed: Sequence = ()) -> list[
             if r.runs.get(line.key) and any(k in keys for k, _ in line.config):
                 by_row.setdefault(line.row.key, []).append(line)
         own = functools.partial(_has_own_run, r, {run.path.resolve() for run in changed})
-        for lines in by_row.values():
-            base = max([x for x in lines if own(x)] or lines, key=lambda line: len(r.runs[line.key]))
+        bases = {row: max([x for x in lines if own(x)] or lines, key=lambda line: len(r.runs[line.key]))
+                 for row, lines in by_row.items()}
+        for row, lines in by_row.items():
+            base = bases[row]
             for line in lines:
                 if line is not base:
                     cells = _cells(r, {m.key: paired_difference(r.runs[line.key], r.runs[base.key], m)
@@ -547,10 +558,8 @@ def setting_effects(shown, keys: Sequence[str], changed: Sequence = ()) -> list[
                     out.append(f"Table {r.table.name} ({_where(r)}), {line.label} − {base.label} (seeds "
                                f"{', '.join(map(str, seeds))}): {cells}")
         if r.table.name == "I" and {"rift", "forsim"} <= set(by_row):  # C1's comparison at each setting
-            bases = {line.key: max([x for x in lines if own(x)] or lines, key=lambda x: len(r.runs[x.key])).key
-                     for lines in by_row.values() for line in lines}
             for pair in paired_view(r, "rift").pairs:
-                if pair.line.row.key == "forsim" and bases[pair.line.key] != pair.line.key:
+                if pair.line.row.key == "forsim" and bases["forsim"].key != pair.line.key:
                     out.append(f"Table I ({_where(r)}), {pair.line.label} − {pair.base.label}: "
                                + _cells(r, pair.cells))
     return out
@@ -563,9 +572,9 @@ def ablation_effects(shown, pairs: Sequence[tuple[str, str]]) -> list[str]:
 
     out = []
     for r in shown:
-        keys = {line.row.key for line in r.lines if r.runs.get(line.key)}
         if _scenario_of(r.env) is not None:
             continue
+        keys = {line.row.key for line in r.lines if r.runs.get(line.key)}
         for ablation, base in pairs:
             if ablation not in keys or base not in keys:
                 continue
@@ -578,28 +587,22 @@ def ablation_effects(shown, pairs: Sequence[tuple[str, str]]) -> list[str]:
 
 def _fidelity_periods(fidelity: Sequence[Path]) -> list[str]:
     """``<folder>: decisions every d s, re-plans every r s`` of each fidelity source with a ``config.yaml``."""
-    from omegaconf import OmegaConf
-
-    out = []
-    for csv in fidelity:
-        config = csv.parent / "config.yaml"
-        if config.is_file():
-            cfg = OmegaConf.load(config)
-            out.append(f"`{csv.parent}`: decisions every {OmegaConf.select(cfg, 'env.decision_period')} s, re-plans "
-                       f"every {OmegaConf.select(cfg, 'rollout.replan_period')} s")
-    return out
+    return [f"`{csv.parent}`: decisions every {get('env.decision_period')} s, re-plans every "
+            f"{get('rollout.replan_period')} s" for csv in fidelity if (get := _fidelity_config(csv)) is not None]
 
 
-def setting_tables(sweeps: Sequence[Path], settings: Sequence[Path]) -> tuple[list, list]:
-    """The whole-env tables of the ``settings`` folders' runs together with the main ``sweeps``' runs of the same
-    (env, world, budget), and the settings' runs: what :func:`setting_effects` pairs, apart from the page's tables."""
+def setting_tables(main_runs: Sequence, settings: Sequence[Path]) -> tuple[list, list]:
+    """The whole-env tables of the ``settings`` folders' runs together with the main folders' runs (``main_runs``,
+    the page's, read once) of the same (env, world, budget), and the settings' runs: what :func:`setting_effects`
+    pairs, apart from the page's tables (the main runs are copied: building tables records their rows in them)."""
     from forsim.rows import TABLE_NAMES
     from forsim.tables.aggregate import build_tables
     from forsim.tables.runs import find_runs
 
     extra = [r for r in find_runs(settings) if r.scenario is None]
     where = {(r.table_env, r.budget) for r in extra}
-    main = [r for r in find_runs(sweeps) if r.scenario is None and (r.table_env, r.budget) in where]
+    main = [dataclasses.replace(r, tables={}) for r in main_runs
+            if r.scenario is None and (r.table_env, r.budget) in where]
     return build_tables(main + extra, TABLE_NAMES), extra
 
 
@@ -1117,7 +1120,7 @@ def make_report(folders: Sequence[str | Path], out: str | Path = "docs", fidelit
         with tempfile.TemporaryDirectory() as tmp:  # make_tables' own files: not part of the page
             report = make_tables(sweeps, out=tmp, figures=False, curves=False, tables=TABLE_NAMES)
         output_folder(where, sweeps, [r for r in report.runs if r.scenario is None])
-        changed = setting_tables(sweeps, settings) if settings else ([], [])
+        changed = setting_tables(report.runs, settings) if settings else ([], [])
     except NoTables as err:
         raise BadInput(f"no table can be made: {err}") from err
     except OutputInRunFolder as err:

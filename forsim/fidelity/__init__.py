@@ -86,6 +86,7 @@ class FidelityResult:
     parts: dict[str, dict[str, pd.DataFrame]]
     summary: pd.DataFrame
     info: dict = field(default_factory=dict)
+    _by_scenario: pd.DataFrame | None = field(default=None, init=False, repr=False)  # computed once
 
     @property
     def scenarios(self) -> list[str]:
@@ -93,7 +94,12 @@ class FidelityResult:
 
     def by_scenario(self) -> pd.DataFrame:
         """The summary of each scenario's units alone, ``scenario`` its first column, where the units come from more
-        than one scenario (``env=mix``); else empty. Rows and intervals as :attr:`summary`'s."""
+        than one scenario (``env=mix``); else empty. Rows and intervals as :attr:`summary`'s; bootstrapped once."""
+        if self._by_scenario is None:
+            self._by_scenario = self._summarise_scenarios()
+        return self._by_scenario
+
+    def _summarise_scenarios(self) -> pd.DataFrame:
         if len(self.scenarios) < 2:
             return pd.DataFrame(columns=["scenario", *self.summary.columns])
         tables = []
@@ -178,17 +184,19 @@ def measure(overrides: Sequence[str], planner, predictor, pairs: Mapping[str, tu
     t_play = time.perf_counter() - t0
     rows, scene, real_a = _stage_a_real(cfg, batch, frames, reward)  # 2.
     b_inputs = stage_b.stacked() if stage_b.real else None
+    unit_scenario = {"A": scenarios[rows["world"].numpy()],  # each unit's episode's scenario
+                     "B": scenarios[torch.cat(stage_b.world).numpy()] if b_inputs is not None else None}
     parts: dict[str, dict[str, pd.DataFrame]] = {"A": {}, "B": {}}
     for label, (center_name, others_name) in pairs.items():  # 3. each pair's virtual futures against the real ones
         t1 = time.perf_counter()
         sim = ForwardSimulator.from_cfg(pair_config(overrides, center_name, others_name), planner, predictor)
         parts["A"][label] = stage_a_parts(_executed(sim, scene, rows, chunk), real_a, float(cfg.env.dt)).assign(
-            scenario=scenarios[rows["world"].numpy()])
+            scenario=unit_scenario["A"])
         if b_inputs is not None:
             b_scene, b_center, b_cand, b_real = b_inputs
             out = _chunked(sim, b_scene, b_center, b_cand, b_real["valid"], chunk)
             parts["B"][label] = stage_b_parts(dict(out.items()), b_real, float(cfg.env.dt)).assign(
-                scenario=scenarios[torch.cat(stage_b.world).numpy()])
+                scenario=unit_scenario["B"])
         log.info("fidelity %s: %.1f s", label, time.perf_counter() - t1)
         if progress:
             print(f"  {label}: simulated in {time.perf_counter() - t1:.1f} s", flush=True)
