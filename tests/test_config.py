@@ -94,6 +94,7 @@ def test_values_that_torch_or_numpy_would_refuse_are_config_errors(override, mes
     validate(make("threads=1", "budget.eval.episodes=500000", "budget.demos.episodes=399999", "seed=9223372036853"))
 
 
+@pytest.mark.slow  # 24 composes, about 6 s
 def test_one_evaluation_key_on_both_worlds_with_each_budgets_counts():
     from forsim.evaluate import eval_episodes
 
